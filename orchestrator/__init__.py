@@ -1,0 +1,1 @@
+"""The experiment orchestrator: configuration, planning, scheduling, executors, store, ranking, reports, CLI."""

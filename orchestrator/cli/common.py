@@ -1,0 +1,74 @@
+"""Helpers shared by sub-commands: JSON output, progress bars, resolving a dataset from arguments."""
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any, Iterable
+
+from tqdm import tqdm
+
+
+def emit_json(obj: Any) -> None:
+    """Write exactly one JSON object on stdout (NaN/inf become null: JSON has neither)."""
+    def clean(v):
+        if isinstance(v, float) and (v != v or v in (float("inf"), float("-inf"))):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+    sys.stdout.write(json.dumps(clean(obj)) + "\n")
+    sys.stdout.flush()
+
+
+def progress(iterable: Iterable | None = None, total: int | None = None, desc: str = "", **kw) -> tqdm:
+    """A progress bar with ETA on stderr (so stdout stays machine-readable); silent when stderr is not a tty
+    unless forced by the caller."""
+    kw.setdefault("file", sys.stderr)
+    kw.setdefault("dynamic_ncols", True)
+    kw.setdefault("mininterval", 0.5)
+    kw.setdefault("disable", None)  # tqdm: disable on non-tty
+    return tqdm(iterable, total=total, desc=desc, **kw)
+
+
+def add_dataset_arguments(parser, *, allow_name: bool = True) -> None:
+    """The ways to name one dataset on the command line: a configured NAME, or --format F --root R."""
+    if allow_name:
+        parser.add_argument("name", nargs="?", metavar="NAME", help="a dataset named in the configuration")
+    parser.add_argument("--format", help="dataset format id (see `orchestrate datasets list`)")
+    parser.add_argument("--root", help="dataset root folder (with --format)")
+    parser.add_argument("--subset", action="store_true", help="accept an incomplete benchmark")
+    parser.add_argument("--pass", dest="pass_", default=None, choices=["clean", "final"],
+                        help="render pass (sceneflow, sintel; default clean)")
+    parser.add_argument("--resolution", default=None, choices=["Q", "H", "F"],
+                        help="MiddEval3 resolution (default H, as the paper)")
+    parser.add_argument("--split", default=None, help="text file restricting the samples (names or relative paths)")
+    parser.add_argument("--decoder", default=None, help="disparity decoder for the `list` format")
+    parser.add_argument("--scale", type=float, default=None, help="disparity scale for the `list` format")
+
+
+def resolve_dataset(args, **build_kw):
+    """The dataset the arguments name: `--format/--root`, or NAME from the configuration."""
+    from stereo.datasets import build_dataset
+    from stereo.errors import StereoError
+
+    options = {k: v for k, v in (("pass_", getattr(args, "pass_", None)),
+                                 ("resolution", getattr(args, "resolution", None)),
+                                 ("split", getattr(args, "split", None)),
+                                 ("decoder", getattr(args, "decoder", None)),
+                                 ("scale", getattr(args, "scale", None))) if v is not None}
+    if getattr(args, "subset", False):
+        options["subset"] = True
+    if getattr(args, "format", None):
+        if not getattr(args, "root", None):
+            raise StereoError("--format needs --root")
+        if options.get("split"):
+            from pathlib import Path
+            options["split"] = Path(options["split"])
+        return build_dataset(args.format, args.root, **options, **build_kw)
+    if not getattr(args, "name", None):
+        raise StereoError("name a configured dataset, or give --format and --root")
+    from orchestrator.config import load_config_from_args
+    config = load_config_from_args(args)
+    return config.dataset(args.name).build(**options, **build_kw)

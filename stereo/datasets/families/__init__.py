@@ -1,0 +1,1 @@
+"""One module per dataset family (discovery rule + decoder); each registers itself on import."""
