@@ -8,8 +8,12 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import cv2
 import numpy as np
 import torch
+
+from stereo.datasets.base import Sample, Transform
+from stereo.errors import StereoError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -45,3 +49,240 @@ def collate(samples: Sequence[dict]) -> dict:
         "nocc": torch.from_numpy(np.stack([s["nocc"] for s in samples]))[:, None],
         "name": [s["name"] for s in samples],
     }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Training augmentation (reference/protocol.md): pad-or-crop first, then photometric work on the crop only.
+# ---------------------------------------------------------------------------------------------------------
+
+IMAGE_KEYS = ("left", "right")
+# ITU-R 601 luma, the grey that torchvision's contrast and saturation blend towards.
+GRAY_WEIGHTS = np.array([0.2989, 0.587, 0.114], dtype=np.float32)
+
+
+class Compose:
+    """Apply transforms in order, all drawing from the one generator (so a seed fixes the whole chain)."""
+
+    def __init__(self, transforms: Sequence[Transform]):
+        self.transforms = list(transforms)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        for t in self.transforms:
+            sample = t(sample, rng)
+        return sample
+
+    def __repr__(self) -> str:
+        return f"Compose({self.transforms!r})"
+
+
+class RandomCrop:
+    """Crop every per-pixel array of the sample to `size` = (H, W) at one random offset.
+
+    Where the image is smaller than the crop along an axis, the sample is padded instead, placed at a random
+    offset inside the H×W canvas: images are edge-replicated (as the evaluation protocol pads them), `disp` is
+    padded with 0 and `valid`/`nocc` with False, so padded pixels never supervise. Left and right share the
+    offset, hence disparities stay correct. Per-pixel arrays are those whose first two dimensions equal the
+    image size; everything else passes through.
+    """
+
+    def __init__(self, size: tuple[int, int] = (352, 640)):
+        h, w = (int(v) for v in size)
+        if h <= 0 or w <= 0:
+            raise StereoError(f"crop size must be positive, got {h}x{w} (H×W)")
+        self.size = (h, w)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        h, w = sample["left"].shape[:2]
+        ch, cw = self.size
+        # Along each axis: a crop offset into the image (>= 0), or minus the padding before it (< 0).
+        y = _offset(rng, h, ch)
+        x = _offset(rng, w, cw)
+        out = dict(sample)
+        for key, arr in sample.items():
+            if isinstance(arr, np.ndarray) and arr.shape[:2] == (h, w):
+                out[key] = _crop_or_pad(arr, y, x, ch, cw, replicate=key in IMAGE_KEYS)
+        return out
+
+    def __repr__(self) -> str:
+        return f"RandomCrop(size={self.size})"
+
+
+def _offset(rng: np.random.Generator, size: int, crop: int) -> int:
+    if size >= crop:
+        return int(rng.integers(0, size - crop + 1))
+    return -int(rng.integers(0, crop - size + 1))
+
+
+def _crop_or_pad(arr: np.ndarray, y: int, x: int, ch: int, cw: int, replicate: bool) -> np.ndarray:
+    h, w = arr.shape[:2]
+    y0, x0 = max(y, 0), max(x, 0)
+    part = arr[y0:y0 + ch, x0:x0 + cw]
+    top, left = max(-y, 0), max(-x, 0)
+    bottom, right = ch - top - part.shape[0], cw - left - part.shape[1]
+    if not (top or left or bottom or right):
+        return np.ascontiguousarray(part)
+    if arr.dtype == np.bool_:
+        out = np.zeros((ch, cw) + arr.shape[2:], dtype=np.bool_)
+        out[top:top + part.shape[0], left:left + part.shape[1]] = part
+        return out
+    border = cv2.BORDER_REPLICATE if replicate else cv2.BORDER_CONSTANT
+    return cv2.copyMakeBorder(np.ascontiguousarray(part), top, bottom, left, right, border, value=0)
+
+
+class ColorJitter:
+    """Brightness, contrast, saturation and hue jitter in a random order, as torchvision's ColorJitter does on
+    the PIL images RAFT-Stereo and OpenStereo feed it (each step rounds and saturates to uint8).
+
+    Factors are drawn uniformly from the given ranges, the hue shift from [-hue, hue] (fraction of the colour
+    circle; applied in float HSV, so it is exact up to the final rounding). With probability
+    1 - asymmetric_prob both images get the same factors and order, and the contrast reference (mean grey) is
+    pooled over both, as jittering the stacked pair does; otherwise each image draws its own.
+    """
+
+    def __init__(self, brightness=(0.6, 1.4), contrast=(0.6, 1.4), saturation=(0.6, 1.4), hue: float = 0.159,
+                 asymmetric_prob: float = 0.2):
+        for label, span in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation)):
+            lo, hi = span
+            if not 0 <= lo <= hi:
+                raise StereoError(f"{label} range must satisfy 0 <= low <= high, got {span}")
+        if not 0 <= hue <= 0.5:
+            raise StereoError(f"hue must lie in [0, 0.5], got {hue}")
+        if not 0 <= asymmetric_prob <= 1:
+            raise StereoError(f"asymmetric_prob must lie in [0, 1], got {asymmetric_prob}")
+        self.brightness, self.contrast, self.saturation = tuple(brightness), tuple(contrast), tuple(saturation)
+        self.hue = float(hue)
+        self.asymmetric_prob = float(asymmetric_prob)
+
+    def draw(self, rng: np.random.Generator) -> dict:
+        """One set of jitter parameters: the op order and the four factors."""
+        return {"order": rng.permutation(4),
+                "brightness": float(rng.uniform(*self.brightness)),
+                "contrast": float(rng.uniform(*self.contrast)),
+                "saturation": float(rng.uniform(*self.saturation)),
+                "hue": float(rng.uniform(-self.hue, self.hue))}
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        out = dict(sample)
+        if rng.random() < self.asymmetric_prob:
+            for key in IMAGE_KEYS:
+                out[key] = apply_jitter([sample[key]], self.draw(rng))[0]
+        else:
+            out.update(zip(IMAGE_KEYS, apply_jitter([sample[k] for k in IMAGE_KEYS], self.draw(rng))))
+        return out
+
+    def __repr__(self) -> str:
+        return (f"ColorJitter(brightness={self.brightness}, contrast={self.contrast}, "
+                f"saturation={self.saturation}, hue={self.hue}, asymmetric_prob={self.asymmetric_prob})")
+
+
+def apply_jitter(images: list[np.ndarray], params: dict) -> list[np.ndarray]:
+    """Jitter uint8 RGB images with one parameter set (see `ColorJitter.draw`); returns new images.
+
+    brightness b: x*b; contrast c: c*x + (1-c)*m, m the mean grey pooled over all `images`; saturation s:
+    s*x + (1-s)*grey(x); hue: rotation of the HSV hue. Each linear step is one 3×4 `cv2.transform`.
+    """
+    images = [img.copy() for img in images]  # then every step works in place
+    eye = np.eye(3, dtype=np.float32)
+    for op in params["order"]:
+        if op == 0:
+            _affine(images, eye * params["brightness"], 0.0)
+        elif op == 1:
+            c = params["contrast"]
+            npix = sum(img.shape[0] * img.shape[1] for img in images)
+            grey = sum(float(GRAY_WEIGHTS @ np.array(cv2.mean(img)[:3], np.float32)) * img.shape[0] * img.shape[1]
+                       for img in images) / npix
+            _affine(images, eye * c, (1.0 - c) * grey)
+        elif op == 2:
+            s = params["saturation"]
+            _affine(images, eye * s + (1.0 - s) * np.tile(GRAY_WEIGHTS, (3, 1)), 0.0)
+        elif params["hue"] != 0.0:
+            for img in images:
+                _rotate_hue(img, params["hue"] * 360.0)
+    return images
+
+
+def _affine(images: list[np.ndarray], matrix: np.ndarray, offset: float) -> None:
+    m = np.concatenate([matrix, np.full((3, 1), offset, np.float32)], axis=1)
+    for img in images:
+        cv2.transform(img, m, dst=img)  # uint8 in, uint8 out: rounds and saturates
+
+
+def _rotate_hue(img: np.ndarray, degrees: float, rows: int = 32) -> None:
+    """Rotate the hue of a uint8 RGB image in place, through float HSV (H in degrees: no quantisation).
+
+    Works in bands of `rows` rows so the float intermediates stay in cache (3x faster than whole-image).
+    """
+    h, w = img.shape[:2]
+    shift = (float(degrees), 0.0, 0.0, 0.0)
+    rgb = np.empty((min(rows, h), w, 3), np.float32)
+    hsv = np.empty_like(rgb)
+    for y in range(0, h, rows):
+        band = img[y:y + rows]
+        f, g = rgb[:band.shape[0]], hsv[:band.shape[0]]
+        np.copyto(f, band, casting="unsafe")
+        cv2.cvtColor(f, cv2.COLOR_RGB2HSV, dst=g)
+        cv2.add(g, shift, dst=g)  # OpenCV wraps a hue outside [0, 360) on the way back
+        cv2.cvtColor(g, cv2.COLOR_HSV2RGB, dst=f)
+        cv2.convertScaleAbs(f, dst=band)  # rounds and saturates to uint8
+
+
+class RandomErase:
+    """With probability `prob`, paint 1..max_boxes boxes (sides drawn from `size`, inclusive) into the RIGHT
+    image, filled with its mean colour before erasing: simulates occlusions seen by one camera only.
+
+    A box starts anywhere in the image and is clipped at its border (as RAFT-Stereo's eraser does). The left
+    image and the ground truth are untouched: the left view stays fully supervised.
+    """
+
+    def __init__(self, prob: float = 0.5, max_boxes: int = 2, size: tuple[int, int] = (50, 99)):
+        if not 0 <= prob <= 1:
+            raise StereoError(f"erase probability must lie in [0, 1], got {prob}")
+        if max_boxes < 1 or not 0 < size[0] <= size[1]:
+            raise StereoError(f"erase needs max_boxes >= 1 and 0 < min size <= max size, got {max_boxes}, {size}")
+        self.prob, self.max_boxes, self.size = float(prob), int(max_boxes), (int(size[0]), int(size[1]))
+
+    def boxes(self, rng: np.random.Generator, h: int, w: int) -> list[tuple[int, int, int, int]]:
+        """The (y0, x0, y1, x1) boxes of one draw, clipped to the image (empty when not erasing)."""
+        if rng.random() >= self.prob:
+            return []
+        out = []
+        for _ in range(int(rng.integers(1, self.max_boxes + 1))):
+            x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, h))
+            dx, dy = (int(v) for v in rng.integers(self.size[0], self.size[1] + 1, size=2))
+            out.append((y0, x0, min(y0 + dy, h), min(x0 + dx, w)))
+        return out
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        right = sample["right"]
+        boxes = self.boxes(rng, *right.shape[:2])
+        if not boxes:
+            return sample
+        mean = np.round(np.array(cv2.mean(right)[:3])).astype(np.uint8)
+        right = right.copy()
+        for y0, x0, y1, x1 in boxes:
+            right[y0:y1, x0:x1] = mean
+        out = dict(sample)
+        out["right"] = right
+        return out
+
+    def __repr__(self) -> str:
+        return f"RandomErase(prob={self.prob}, max_boxes={self.max_boxes}, size={self.size})"
+
+
+def build_train_transform(crop: tuple[int, int] | None = (352, 640), jitter: bool = True,
+                          asymmetric_prob: float = 0.2, erase_prob: float = 0.5,
+                          brightness=(0.6, 1.4), contrast=(0.6, 1.4), saturation=(0.6, 1.4), hue: float = 0.159,
+                          erase_boxes: int = 2, erase_size: tuple[int, int] = (50, 99)) -> Transform:
+    """The paper's training augmentation: pad-or-crop to `crop` (None: keep the size), colour jitter
+    (symmetric, asymmetric with `asymmetric_prob`), right-image erasing with `erase_prob`. No scaling, no flips.
+
+    The crop comes first so the photometric steps only touch the crop's pixels (the loader's speed).
+    """
+    steps: list[Transform] = []
+    if crop is not None:
+        steps.append(RandomCrop(crop))
+    if jitter:
+        steps.append(ColorJitter(brightness, contrast, saturation, hue, asymmetric_prob))
+    if erase_prob > 0:
+        steps.append(RandomErase(erase_prob, erase_boxes, erase_size))
+    return Compose(steps)

@@ -25,3 +25,21 @@ def shared_data() -> Path:
     """Root of the real samples (../shared/data)."""
     require(SHARED_DATA.is_dir(), f"real sample data at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> str:
+    """SQLAlchemy URL of a PostgreSQL test database (`.ci/postgres.sh start` prints one); its database is
+    emptied by the tests that use it."""
+    url = os.environ.get("STEREO_TEST_POSTGRES_URL", "")
+    require(bool(url), "a PostgreSQL server (set STEREO_TEST_POSTGRES_URL; `bash .ci/postgres.sh start` prints it)")
+    return url
+
+
+@pytest.fixture(scope="session")
+def slurm_cluster() -> None:
+    """A reachable Slurm cluster with accounting (`sacct`), as `.ci/slurm-single-node.sh start` sets up."""
+    import shutil
+    import subprocess
+    ok = bool(shutil.which("sbatch")) and subprocess.run(["scontrol", "ping"], capture_output=True, text=True).stdout.count("UP") > 0
+    require(ok, "a Slurm cluster (`bash .ci/slurm-single-node.sh start`)")

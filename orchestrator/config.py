@@ -1,0 +1,594 @@
+"""The experiment configuration: `experiments.yaml` validated into typed, frozen objects.
+
+Why a hand-written validator: every mistake must name the YAML line and the key path (`train[3].root`, line 42),
+and unknown keys must be rejected (a typo such as `iter:` would otherwise silently train with the default).
+The YAML is read with `yaml.safe_load` semantics; the composed node tree supplies the line numbers.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+from stereo.errors import StereoError
+
+BENCHMARKS = ("kitti12", "kitti15", "middlebury", "eth3d")
+HEADLINE_METRIC = {"kitti12": "d1", "kitti15": "d1", "middlebury": "bad2", "eth3d": "bad1"}
+METRICS = ("epe", "d1", "bad1", "bad2", "bad3")
+OPTION_KEYS = {"pass": "pass_", "pass_": "pass_", "resolution": "resolution", "split": "split", "subset": "subset",
+               "decoder": "decoder", "scale": "scale", "params": "params"}
+DEFAULT_CONFIG = "experiments.yaml"
+DEMO_CONFIG = "demo.yaml"
+
+
+class ConfigError(StereoError):
+    """A configuration mistake, located by file, line and key path."""
+
+    def __init__(self, message: str, *, source: str | None = None, line: int | None = None, key: str | None = None):
+        where = source or "configuration"
+        if line is not None:
+            where += f", line {line}"
+        if key:
+            where += f", key {key}"
+        self.source, self.line, self.key = source, line, key
+        super().__init__(f"{where}: {message}")
+
+
+# ---------------------------------------------------------------------------------------------- typed objects
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """One dataset: training set, pretraining set or benchmark (then `benchmark` and `metric` are set)."""
+
+    name: str
+    label: str
+    format: str
+    root: Path
+    options: Mapping[str, Any] = field(default_factory=dict)   # DatasetOptions field names (pass_, resolution, ...)
+    metadata: Mapping[str, Any] = field(default_factory=dict)  # descriptive columns for the report
+    benchmark: str | None = None
+    metric: str | None = None
+    synth: Mapping[str, Any] | None = None                     # a pseudo-stereo source synthesised by a plan node
+    line: int | None = None
+
+    def build(self, **option_fields):
+        """The dataset's loader (`StereoDataset`); `option_fields` override the configured options."""
+        from stereo.datasets import build_dataset
+        options = {**self.option_fields(), **option_fields}
+        return build_dataset(self.format, self.root, name=self.name, **options)
+
+    def option_fields(self) -> dict:
+        """Configured options as `DatasetOptions` keyword arguments (split as a Path)."""
+        out = dict(self.options)
+        if out.get("split") is not None:
+            out["split"] = Path(out["split"])
+        return out
+
+    def to_spec(self) -> dict:
+        """Plain data describing the dataset, as jobs receive it."""
+        return {"name": self.name, "label": self.label, "format": self.format, "root": str(self.root),
+                "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in self.options.items()},
+                "benchmark": self.benchmark, "synth": dict(self.synth) if self.synth else None}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The model to fine-tune: a registered name (or `target` import path) with arguments, or an external trainer
+    given as command templates (`train_command`, `predict_command`: argument lists with {placeholders})."""
+
+    name: str
+    args: Mapping[str, Any] = field(default_factory=dict)
+    target: str | None = None
+    train_command: tuple[str, ...] | None = None
+    predict_command: tuple[str, ...] | None = None
+    decoder: str | None = None          # how an external predict_command's outputs are read (default pfm)
+
+    @property
+    def external(self) -> bool:
+        return self.train_command is not None
+
+    def to_spec(self) -> dict:
+        return {"name": self.name, "args": dict(self.args), "target": self.target,
+                "train_command": list(self.train_command) if self.train_command else None,
+                "predict_command": list(self.predict_command) if self.predict_command else None,
+                "decoder": self.decoder}
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """One training schedule (iterations and the trainer arguments that differ from the paper's defaults)."""
+
+    iters: int
+    batch_size: int = 16
+    lr: float | None = None
+    crop: tuple[int, int] | None = None
+    checkpoint_every: int | None = None
+    args: Mapping[str, Any] = field(default_factory=dict)   # any other `stereo.train.TrainConfig` field
+
+    def to_spec(self) -> dict:
+        out = {"iters": self.iters, "batch_size": self.batch_size}
+        if self.lr is not None:
+            out["lr"] = self.lr
+        if self.crop is not None:
+            out["crop"] = list(self.crop)
+        if self.checkpoint_every is not None:
+            out["checkpoint_every"] = self.checkpoint_every
+        out.update(self.args)
+        return out
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Where the common initial model comes from: trained on `dataset`, or a given `checkpoint` file."""
+
+    dataset: DatasetConfig | None = None
+    checkpoint: Path | None = None
+    label: str = "SF"
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Where nodes run. `gpus` per run (0: CPU); `slots`: concurrent CPU runs; `threads`: torch threads per run;
+    `lease_seconds`: how long a claim lives without a heartbeat; `slurm`: options for the Slurm executor."""
+
+    kind: str = "local"
+    gpus: int = 1
+    slots: int | None = None
+    threads: int | None = None
+    lease_seconds: float = 60.0
+    heartbeat_seconds: float | None = None
+    slurm: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def heartbeat(self) -> float:
+        return self.heartbeat_seconds if self.heartbeat_seconds else max(0.05, self.lease_seconds / 4)
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """Evaluation settings: which benchmarks keep their predictions (for the qualitative figure)."""
+
+    save_predictions: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str
+    model: ModelConfig
+    pretrain: PretrainConfig
+    train: tuple[DatasetConfig, ...]
+    benchmarks: tuple[DatasetConfig, ...]
+    schedules: Mapping[str, ScheduleConfig]
+    protocol: str = "stereo-anything"
+    seed: int = 0
+    revision: int | str = 0
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    store_url: str | None = None
+    results_dir: Path = Path("results")
+    description: str = ""
+    path: Path | None = None
+    raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
+
+    def all_datasets(self) -> list[DatasetConfig]:
+        out = [self.pretrain.dataset] if self.pretrain.dataset else []
+        return out + list(self.train) + list(self.benchmarks)
+
+    def dataset(self, name: str) -> DatasetConfig:
+        """A configured dataset by name or label (case-insensitive)."""
+        for ds in self.all_datasets():
+            if name in (ds.name, ds.label) or name.lower() in (ds.name.lower(), ds.label.lower()):
+                return ds
+        known = ", ".join(d.name for d in self.all_datasets())
+        raise ConfigError(f"no dataset named {name!r}; configured: {known}", source=str(self.path or "configuration"))
+
+    def benchmark(self, benchmark_id: str) -> DatasetConfig:
+        for ds in self.benchmarks:
+            if ds.benchmark == benchmark_id or ds.name == benchmark_id:
+                return ds
+        raise ConfigError(f"no benchmark {benchmark_id!r} configured", source=str(self.path or "configuration"))
+
+    def schedule(self, kind: str) -> ScheduleConfig:
+        try:
+            return self.schedules[kind]
+        except KeyError:
+            raise ConfigError(f"no schedule.{kind} block", source=str(self.path), key=f"schedule.{kind}") from None
+
+    def check_roots(self, datasets: Iterable[DatasetConfig] | None = None) -> None:
+        """Reject datasets whose root does not exist (called by the commands that read the data)."""
+        for ds in (self.all_datasets() if datasets is None else datasets):
+            if ds.synth:
+                continue  # a pseudo-stereo source is written by its synth node
+            if not ds.root.exists():
+                raise ConfigError(f"dataset {ds.name!r}: root {ds.root} does not exist", source=str(self.path),
+                                  line=ds.line, key=f"{ds.name}.root")
+
+    @property
+    def store(self) -> str:
+        return self.store_url or f"sqlite:///{(self.results_dir / 'experiments.db').resolve()}"
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.results_dir / "runs"
+
+
+# ---------------------------------------------------------------------------------------------- YAML with lines
+
+def _line_map(node, path: tuple = (), out: dict | None = None) -> dict:
+    """Map each key path (tuple of keys / indices) to its 1-based line in the YAML text."""
+    out = {} if out is None else out
+    out.setdefault(path, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            key = key_node.value
+            out[path + (key,)] = key_node.start_mark.line + 1
+            _line_map(value_node, path + (key,), out)
+            out[path + (key,)] = key_node.start_mark.line + 1
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _line_map(item, path + (i,), out)
+    return out
+
+
+def _fmt(path: tuple) -> str:
+    s = ""
+    for p in path:
+        s += f"[{p}]" if isinstance(p, int) else (f".{p}" if s else str(p))
+    return s or "(top level)"
+
+
+class _Reader:
+    """Walks the loaded data with the line map, raising ConfigError with locations."""
+
+    def __init__(self, source: str, lines: dict, base_dir: Path):
+        self.source, self.lines, self.base_dir = source, lines, base_dir
+
+    def line(self, path: tuple) -> int | None:
+        while path not in self.lines and path:
+            path = path[:-1]
+        return self.lines.get(path)
+
+    def fail(self, path: tuple, message: str):
+        raise ConfigError(message, source=self.source, line=self.line(path), key=_fmt(path))
+
+    def mapping(self, value, path, allowed: Iterable[str], required: Iterable[str] = ()) -> dict:
+        if value is None:
+            value = {}
+        if not isinstance(value, dict):
+            self.fail(path, f"expected a mapping, got {type(value).__name__}")
+        allowed = set(allowed)
+        for key in value:
+            if key not in allowed:
+                self.fail(path + (key,), f"unknown key {key!r}; allowed here: {', '.join(sorted(allowed))}")
+        for key in required:
+            if value.get(key) is None:
+                self.fail(path + (key,) if key in value else path, f"missing value for {key!r}")
+        return value
+
+    def typed(self, value, path, types, what: str):
+        if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+            self.fail(path, f"expected {what}, got {value!r}")
+        if not isinstance(value, types):
+            self.fail(path, f"expected {what}, got {type(value).__name__} {value!r}")
+        return value
+
+    def string(self, value, path):
+        return self.typed(value, path, str, "a string")
+
+    def integer(self, value, path, minimum: int | None = None):
+        v = self.typed(value, path, int, "an integer")
+        if minimum is not None and v < minimum:
+            self.fail(path, f"must be at least {minimum}, got {v}")
+        return v
+
+    def number(self, value, path, positive: bool = False):
+        v = float(self.typed(value, path, (int, float), "a number"))
+        if positive and not v > 0:
+            self.fail(path, f"must be positive, got {v}")
+        return v
+
+    def boolean(self, value, path):
+        return self.typed(value, path, bool, "true or false")
+
+    def path(self, value, path) -> Path:
+        p = Path(os.path.expanduser(self.string(value, path)))
+        return p if p.is_absolute() else (self.base_dir / p)
+
+    def command(self, value, path) -> tuple[str, ...]:
+        import shlex
+        if isinstance(value, str):
+            try:
+                parts = shlex.split(value)
+            except ValueError as exc:
+                self.fail(path, f"cannot split the command: {exc}")
+        elif isinstance(value, list) and all(isinstance(v, (str, int, float)) for v in value):
+            parts = [str(v) for v in value]
+        else:
+            self.fail(path, "expected a command: a list of arguments or one string (split like a shell, never run "
+                            "by one)")
+        if not parts:
+            self.fail(path, "empty command")
+        return tuple(parts)
+
+
+_DATASET_KEYS = ("name", "label", "format", "root", "options", "metadata", "benchmark", "metric", "synth")
+
+
+def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
+    allowed = _DATASET_KEYS if benchmark else tuple(k for k in _DATASET_KEYS if k not in ("benchmark", "metric"))
+    v = r.mapping(value, path, allowed, required=("name", "format") + (("benchmark",) if benchmark else ()))
+    name = r.string(v["name"], path + ("name",))
+    label = r.string(v.get("label") or name, path + ("label",))
+    fmt = r.string(v["format"], path + ("format",))
+    synth = v.get("synth")
+    if synth is not None:
+        synth = r.mapping(synth, path + ("synth",), allowed=set(synth) if isinstance(synth, dict) else ())
+    if v.get("root") is None:
+        if synth is None:
+            r.fail(path + ("root",) if "root" in v else path, f"dataset {name!r}: missing value for 'root'")
+        root = None
+    else:
+        root = r.path(v["root"], path + ("root",))
+    opts_in = r.mapping(v.get("options"), path + ("options",), allowed=OPTION_KEYS)
+    options: dict[str, Any] = {}
+    for key, val in opts_in.items():
+        p = path + ("options", key)
+        field_name = OPTION_KEYS[key]
+        if field_name == "pass_":
+            if val not in ("clean", "final"):
+                r.fail(p, f"expected 'clean' or 'final', got {val!r}")
+        elif field_name == "resolution":
+            if val not in ("Q", "H", "F"):
+                r.fail(p, f"expected Q, H or F, got {val!r}")
+        elif field_name == "split":
+            val = str(r.path(val, p))
+        elif field_name == "subset":
+            r.boolean(val, p)
+        elif field_name == "decoder":
+            r.string(val, p)
+        elif field_name == "scale":
+            val = r.number(val, p, positive=True)
+        elif field_name == "params":
+            r.typed(val, p, dict, "a mapping")
+        options[field_name] = val
+    metadata = r.typed(v.get("metadata") or {}, path + ("metadata",), dict, "a mapping")
+    bench = metric = None
+    if benchmark:
+        bench = r.string(v["benchmark"], path + ("benchmark",))
+        if bench not in BENCHMARKS:
+            r.fail(path + ("benchmark",), f"unknown benchmark {bench!r}; known: {', '.join(BENCHMARKS)}")
+        metric = r.string(v.get("metric") or HEADLINE_METRIC[bench], path + ("metric",))
+        if metric not in METRICS:
+            r.fail(path + ("metric",), f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+    if root is None:
+        root = r.base_dir / "data" / "pseudo" / name
+    return DatasetConfig(name=name, label=label, format=fmt, root=root, options=options, metadata=dict(metadata),
+                         benchmark=bench, metric=metric, synth=dict(synth) if synth else None, line=r.line(path))
+
+
+_SCHEDULE_KEYS = ("iters", "batch_size", "lr", "crop", "checkpoint_every", "args")
+
+
+def _schedule(r: _Reader, value, path) -> ScheduleConfig:
+    v = r.mapping(value, path, _SCHEDULE_KEYS, required=("iters",))
+    crop = v.get("crop")
+    if crop is not None:
+        if not (isinstance(crop, list) and len(crop) == 2 and all(isinstance(c, int) and not isinstance(c, bool)
+                                                                  and c > 0 for c in crop)):
+            r.fail(path + ("crop",), f"expected [height, width] in pixels, got {crop!r}")
+        crop = (crop[0], crop[1])
+    return ScheduleConfig(
+        iters=r.integer(v["iters"], path + ("iters",), minimum=1),
+        batch_size=r.integer(v.get("batch_size", 16), path + ("batch_size",), minimum=1),
+        lr=None if v.get("lr") is None else r.number(v["lr"], path + ("lr",), positive=True),
+        crop=crop,
+        checkpoint_every=None if v.get("checkpoint_every") is None else
+        r.integer(v["checkpoint_every"], path + ("checkpoint_every",), minimum=1),
+        args=dict(r.typed(v.get("args") or {}, path + ("args",), dict, "a mapping")))
+
+
+def _model(r: _Reader, value, path) -> ModelConfig:
+    v = r.mapping(value, path, ("name", "args", "target", "train_command", "predict_command", "decoder"),
+                  required=("name",))
+    train_cmd = None if v.get("train_command") is None else r.command(v["train_command"], path + ("train_command",))
+    pred_cmd = None if v.get("predict_command") is None else r.command(v["predict_command"],
+                                                                        path + ("predict_command",))
+    if (train_cmd is None) != (pred_cmd is None):
+        r.fail(path, "an external model needs both train_command and predict_command")
+    return ModelConfig(name=r.string(v["name"], path + ("name",)),
+                       args=dict(r.typed(v.get("args") or {}, path + ("args",), dict, "a mapping")),
+                       target=None if v.get("target") is None else r.string(v["target"], path + ("target",)),
+                       train_command=train_cmd, predict_command=pred_cmd,
+                       decoder=None if v.get("decoder") is None else r.string(v["decoder"], path + ("decoder",)))
+
+
+def _executor(r: _Reader, value, path) -> ExecutorConfig:
+    v = r.mapping(value, path, ("kind", "gpus", "slots", "threads", "lease_seconds", "heartbeat_seconds", "slurm"))
+    kind = r.string(v.get("kind", "local"), path + ("kind",))
+    if kind not in ("local", "slurm"):
+        r.fail(path + ("kind",), f"unknown executor {kind!r}; known: local, slurm")
+    return ExecutorConfig(
+        kind=kind,
+        gpus=r.integer(v.get("gpus", 1), path + ("gpus",), minimum=0),
+        slots=None if v.get("slots") is None else r.integer(v["slots"], path + ("slots",), minimum=1),
+        threads=None if v.get("threads") is None else r.integer(v["threads"], path + ("threads",), minimum=1),
+        lease_seconds=r.number(v.get("lease_seconds", 60.0), path + ("lease_seconds",), positive=True),
+        heartbeat_seconds=None if v.get("heartbeat_seconds") is None else
+        r.number(v["heartbeat_seconds"], path + ("heartbeat_seconds",), positive=True),
+        slurm=dict(r.typed(v.get("slurm") or {}, path + ("slurm",), dict, "a mapping")))
+
+
+_TOP_KEYS = ("experiment", "description", "model", "pretrain", "train", "benchmarks", "schedule", "protocol", "seed",
+             "revision", "executor", "evaluation", "store", "results")
+
+
+def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir: Path | None = None,
+                 path: Path | None = None) -> ExperimentConfig:
+    """Validate loaded YAML data into an ExperimentConfig (locations from `lines` when known)."""
+    r = _Reader(source, lines or {}, base_dir or Path.cwd())
+    top = r.mapping(data, (), _TOP_KEYS, required=("experiment", "model", "pretrain", "train", "benchmarks",
+                                                   "schedule"))
+    model = _model(r, top["model"], ("model",))
+    pre = r.mapping(top["pretrain"], ("pretrain",), ("dataset", "checkpoint", "label"))
+    if (pre.get("dataset") is None) == (pre.get("checkpoint") is None):
+        r.fail(("pretrain",), "give exactly one of pretrain.dataset (train it) or pretrain.checkpoint (a file)")
+    pretrain = PretrainConfig(
+        dataset=None if pre.get("dataset") is None else _dataset(r, pre["dataset"], ("pretrain", "dataset"),
+                                                                 benchmark=False),
+        checkpoint=None if pre.get("checkpoint") is None else r.path(pre["checkpoint"], ("pretrain", "checkpoint")),
+        label=r.string(pre.get("label", "SF"), ("pretrain", "label")))
+    train_list = r.typed(top["train"], ("train",), list, "a list of datasets")
+    train = tuple(_dataset(r, d, ("train", i), benchmark=False) for i, d in enumerate(train_list))
+    bench_list = r.typed(top["benchmarks"], ("benchmarks",), list, "a list of benchmarks")
+    benchmarks = tuple(_dataset(r, d, ("benchmarks", i), benchmark=True) for i, d in enumerate(bench_list))
+    if not train:
+        r.fail(("train",), "no training datasets")
+    if not benchmarks:
+        r.fail(("benchmarks",), "no benchmarks")
+    seen: dict[str, tuple] = {}
+    for kind, items in (("train", train), ("benchmarks", benchmarks)):
+        for i, ds in enumerate(items):
+            for ident in {ds.name.lower(), ds.label.lower()}:
+                if ident in seen and seen[ident] != (kind, i):
+                    r.fail((kind, i, "name"), f"dataset name or label {ident!r} used twice")
+                seen[ident] = (kind, i)
+    bench_ids = [b.benchmark for b in benchmarks]
+    if len(set(bench_ids)) != len(bench_ids):
+        r.fail(("benchmarks",), f"a benchmark is listed twice: {bench_ids}")
+    sched_in = r.mapping(top["schedule"], ("schedule",), ("pretrain", "finetune", "mix"),
+                         required=("finetune", "mix") + (("pretrain",) if pretrain.dataset else ()))
+    schedules = {k: _schedule(r, v, ("schedule", k)) for k, v in sched_in.items() if v is not None}
+    ev = r.mapping(top.get("evaluation"), ("evaluation",), ("save_predictions",))
+    save = ev.get("save_predictions") or []
+    if save is True:
+        save = list(bench_ids)
+    if not (isinstance(save, list) and all(s in bench_ids for s in save)):
+        r.fail(("evaluation", "save_predictions"), f"expected true or a list of configured benchmarks {bench_ids}")
+    store = top.get("store")
+    store_url = None
+    if isinstance(store, dict):
+        url = r.mapping(store, ("store",), ("url",)).get("url")
+        store_url = None if url is None else r.string(url, ("store", "url"))
+    elif store is not None:
+        store_url = r.string(store, ("store",))
+    revision = top.get("revision", 0)
+    r.typed(revision, ("revision",), (int, str), "an integer or a string")
+    protocol = r.string(top.get("protocol", "stereo-anything"), ("protocol",))
+    results = top.get("results")
+    return ExperimentConfig(
+        name=r.string(top["experiment"], ("experiment",)),
+        description=r.string(top.get("description") or "", ("description",)),
+        model=model, pretrain=pretrain, train=train, benchmarks=benchmarks, schedules=schedules,
+        protocol=protocol, seed=r.integer(top.get("seed", 0), ("seed",), minimum=0), revision=revision,
+        executor=_executor(r, top.get("executor"), ("executor",)),
+        evaluation=EvaluationConfig(tuple(save)), store_url=store_url,
+        results_dir=r.path(results, ("results",)) if results else Path("results"),
+        path=path, raw=data)
+
+
+# ---------------------------------------------------------------------------------------------- overrides
+
+def apply_override(data: dict, assignment: str) -> None:
+    """Apply one `key.path=value` (value parsed as YAML) to the loaded data, in place.
+
+    List items are addressed by index or by their `name`/`label` (`train.FSD.root=/data/fsd`)."""
+    if "=" not in assignment:
+        raise ConfigError(f"--set {assignment!r}: expected KEY.PATH=VALUE")
+    key, text = assignment.split("=", 1)
+    parts = [p for p in key.strip().split(".") if p]
+    if not parts:
+        raise ConfigError(f"--set {assignment!r}: empty key")
+    try:
+        value = yaml.safe_load(text) if text.strip() else None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {key}: cannot parse value {text!r}: {exc}") from None
+    node: Any = data
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        if isinstance(node, list):
+            idx = None
+            if part.lstrip("-").isdigit():
+                idx = int(part)
+            else:
+                for j, item in enumerate(node):
+                    if isinstance(item, dict) and part in (item.get("name"), item.get("label")):
+                        idx = j
+            if idx is None or not -len(node) <= idx < len(node):
+                raise ConfigError(f"--set {key}: no list item {part!r} under {'.'.join(parts[:i]) or 'top level'}")
+            if last:
+                node[idx] = value
+            else:
+                node = node[idx]
+        elif isinstance(node, dict):
+            if last:
+                node[part] = value
+            else:
+                if node.get(part) is None:
+                    node[part] = {}
+                node = node[part]
+        else:
+            raise ConfigError(f"--set {key}: {'.'.join(parts[:i])} is not a mapping or list")
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_url=None,
+                executor: str | None = None) -> ExperimentConfig:
+    """Read, override and validate a configuration file; relative roots are relative to the file's folder."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"configuration file {path} not found (give --config FILE)") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc}") from None
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        line = exc.problem_mark.line + 1 if exc.problem_mark else None
+        raise ConfigError(f"not valid YAML: {exc.problem}", source=str(path), line=line) from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"not valid YAML: {exc}", source=str(path)) from None
+    lines = _line_map(node) if node is not None else {}
+    overrides = list(overrides)
+    if overrides and isinstance(data, dict):
+        for assignment in overrides:
+            apply_override(data, assignment)
+    if executor:
+        data.setdefault("executor", {})
+        if data["executor"] is None:
+            data["executor"] = {}
+        data["executor"]["kind"] = executor
+    config = parse_config(data, source=str(path), lines=lines, base_dir=path.resolve().parent, path=path)
+    changes = {}
+    if results_dir is not None:
+        changes["results_dir"] = Path(results_dir)
+    if store_url is not None:
+        changes["store_url"] = store_url
+    return dataclasses.replace(config, **changes) if changes else config
+
+
+def config_path_from_args(args) -> Path:
+    """--config, else RESULTS/demo.yaml when it exists, else experiments.yaml in the working folder."""
+    if getattr(args, "config", None):
+        return Path(args.config)
+    results = getattr(args, "results", None)
+    if results and (Path(results) / DEMO_CONFIG).exists():
+        return Path(results) / DEMO_CONFIG
+    return Path(DEFAULT_CONFIG)
+
+
+def load_config_from_args(args) -> ExperimentConfig:
+    """The configuration the global options name (--config, --results, --store, --executor, --set)."""
+    path = config_path_from_args(args)
+    results = getattr(args, "results", None)
+    config = load_config(path, getattr(args, "overrides", None) or (), results_dir=results,
+                         store_url=getattr(args, "store", None), executor=getattr(args, "executor", None))
+    if results is None and config.results_dir == Path("results") and path.name == DEMO_CONFIG:
+        config = dataclasses.replace(config, results_dir=path.parent)
+    return config

@@ -1,0 +1,234 @@
+"""What a job runs: `python -m orchestrator.jobs RUN_DIR` (local subprocess or Slurm) → `run_node(spec, run_dir)`.
+
+A job reads `RUN_DIR/task.json`, calls the `stereo` library (or an external trainer), writes only into RUN_DIR
+and ends with `RUN_DIR/result.json` (atomically). It never touches the store: compute nodes need no database.
+Trainings resume from the last checkpoint in RUN_DIR; a lock on RUN_DIR keeps two processes from ever
+training into the same folder at once. Each attempt is logged in `RUN_DIR/attempts.jsonl` with the
+checkpoints it found, which shows whether a run resumed or started from scratch.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Callable
+
+from stereo.errors import StereoError, TrainingError
+
+from orchestrator.executors.base import RESULT_FILE, TASK_FILE, write_json_atomic
+
+HANDLERS: dict[str, Callable[[dict, Path], dict]] = {}
+ATTEMPTS_FILE = "attempts.jsonl"
+
+
+def handles(*kinds: str):
+    """Register the function that runs nodes of `kinds` (a new node kind is one more handler)."""
+    def wrap(fn):
+        for kind in kinds:
+            HANDLERS[kind] = fn
+        return fn
+    return wrap
+
+
+def run_node(spec: dict, run_dir) -> dict:
+    """Run one node described by `spec` (its dependencies' outputs under spec["inputs"]); returns its outputs."""
+    run_dir = Path(run_dir)
+    try:
+        handler = HANDLERS[spec["kind"]]
+    except KeyError:
+        raise StereoError(f"unknown node kind {spec.get('kind')!r}; known: {', '.join(sorted(HANDLERS))}") from None
+    return handler(spec, run_dir)
+
+
+def _input(spec: dict, key: str | None) -> dict:
+    if key is None:
+        return {}
+    try:
+        return spec["inputs"][key]
+    except KeyError:
+        raise StereoError(f"node input {key} is missing from the task (its node is not done)") from None
+
+
+def build_dataset_from_spec(ds: dict, spec: dict | None = None):
+    """A `StereoDataset` from a dataset spec (a synthesised source reads its synth node's output folder)."""
+    from stereo.datasets import build_dataset
+    options = dict(ds.get("options") or {})
+    if options.get("split"):
+        options["split"] = Path(options["split"])
+    root = ds["root"]
+    synth_key = ((spec or {}).get("synth") or {}).get(ds["name"])
+    if synth_key:
+        root = _input(spec, synth_key)["root"]
+    return build_dataset(ds["format"], root, name=ds["name"], **options)
+
+
+def _training_dataset(spec: dict):
+    datasets = [build_dataset_from_spec(d, spec) for d in spec["datasets"]]
+    if len(datasets) == 1:
+        return datasets[0]
+    from stereo.datasets.mixing import concat
+    return concat(datasets)
+
+
+def _model_name(model: dict) -> str:
+    return model.get("target") or model["name"]
+
+
+def _trainable(model: dict) -> bool:
+    if model.get("train_command"):
+        return True
+    from stereo.models import create_model
+    m = create_model(_model_name(model), **(model.get("args") or {}))
+    return bool(getattr(m, "trainable", True)) and any(p.requires_grad for p in m.parameters())
+
+
+def _torch_threads() -> None:
+    threads = os.environ.get("ORCHESTRATOR_THREADS")
+    if threads:
+        import torch
+        torch.set_num_threads(int(threads))
+
+
+@handles("pretrain", "finetune", "mix")
+def train_node(spec: dict, run_dir: Path) -> dict:
+    """Train (or resume) a model; a classical model without parameters is passed through untrained."""
+    model = spec["model"]
+    if spec.get("checkpoint"):
+        ckpt = Path(spec["checkpoint"])
+        if not ckpt.is_file():
+            raise StereoError(f"pretrain checkpoint {ckpt} does not exist")
+        return {"checkpoint": str(ckpt), "iters": 0}
+    init = _input(spec, spec.get("init")).get("checkpoint") if spec.get("init") else None
+    if not _trainable(model):
+        return {"checkpoint": None, "untrained": True, "iters": 0}
+    dataset = _training_dataset(spec)
+    schedule = dict(spec["schedule"])
+    if model.get("train_command"):
+        from orchestrator.external import run_external_training
+        out = run_external_training(model, dataset, init, int(schedule["iters"]), run_dir)
+        return dict(out) if isinstance(out, dict) else {"checkpoint": str(out)}
+    import dataclasses
+    from stereo.train import TrainConfig, train
+    allowed = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(schedule) - allowed)
+    if unknown:
+        raise TrainingError(f"schedule keys {unknown} are not training options; known: {', '.join(sorted(allowed))}")
+    _torch_threads()
+    config = TrainConfig(model=_model_name(model), model_args=dict(model.get("args") or {}), init=init,
+                         seed=int(spec.get("seed", 0)), **schedule)
+    result = train(config, dataset, run_dir)
+    return {"checkpoint": str(result.checkpoint), "iters": int(result.iters), "final_loss": float(result.final_loss),
+            "train_seconds": float(result.seconds)}
+
+
+@handles("evaluate")
+def evaluate_node(spec: dict, run_dir: Path) -> dict:
+    """Score the model node's checkpoint zero-shot on one benchmark under the configured protocol."""
+    from stereo.evaluate import PredictionFolder, evaluate
+    model_spec = spec["model"]
+    trained = _input(spec, spec["model_node"])
+    dataset = build_dataset_from_spec(spec["dataset"], spec)
+    save = run_dir / "predictions" if spec.get("save_predictions") else None
+    if model_spec.get("predict_command"):
+        from orchestrator.external import run_external_predictions
+        pred_dir = run_dir / "external_predictions"
+        run_external_predictions(model_spec, dataset, trained.get("checkpoint"), pred_dir)
+        predictor = PredictionFolder(pred_dir)
+    else:
+        _torch_threads()
+        from stereo.models import create_model, load_model
+        if trained.get("checkpoint"):
+            predictor = load_model(trained["checkpoint"])
+        else:
+            predictor = create_model(_model_name(model_spec), **(model_spec.get("args") or {}))
+        import torch
+        if torch.cuda.is_available():
+            predictor = predictor.cuda()
+    result = evaluate(predictor, dataset, spec["benchmark"], protocol=spec["protocol"], save_predictions=save)
+    out = result.to_dict()
+    if save is not None:
+        out["predictions"] = {im["name"]: str(save / f"{im['name']}.pfm") for im in out["images"]}
+    return {"evaluation": out}
+
+
+@handles("synth")
+def synth_node(spec: dict, run_dir: Path) -> dict:
+    """Write a pseudo-stereo source with `stereo.pseudo.synthesize`; its output folder is the dataset root."""
+    from stereo import pseudo
+    synthesize = getattr(pseudo, "synthesize", None)
+    if synthesize is None:
+        raise StereoError("stereo.pseudo.synthesize is not available in this installation")
+    out_dir = run_dir / "data"
+    options = dict(spec["synth"])
+    synthesize(out_dir=out_dir, **options)
+    return {"root": str(out_dir)}
+
+
+# ---------------------------------------------------------------------------------------------- process
+
+def _die_with_parent() -> None:
+    """Exit when the orchestrator that started us is gone (Linux parent-death signal)."""
+    parent = os.environ.get("ORCHESTRATOR_PARENT_PID")
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except OSError:
+        return
+
+
+def _lock(run_dir: Path):
+    """An exclusive lock on the run folder, held until the process ends (waits for a dying predecessor)."""
+    import fcntl
+    fh = open(run_dir / ".lock", "w")
+    fcntl.flock(fh, fcntl.LOCK_EX)
+    return fh
+
+
+def _record_attempt(run_dir: Path) -> None:
+    checkpoints = sorted(p.name for p in run_dir.glob("*.pt"))
+    with open(run_dir / ATTEMPTS_FILE, "a") as fh:
+        fh.write(json.dumps({"event": "start", "time": time.time(), "pid": os.getpid(), "host": socket.gethostname(),
+                             "checkpoints": checkpoints}) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 1:
+        print("usage: python -m orchestrator.jobs RUN_DIR", file=sys.stderr)
+        return 2
+    run_dir = Path(argv[0]).resolve()
+    _die_with_parent()
+    rank0 = int(os.environ.get("RANK", "0")) == 0
+    lock = _lock(run_dir) if int(os.environ.get("LOCAL_RANK", "0")) == 0 else None
+    task = json.loads((run_dir / TASK_FILE).read_text())
+    if rank0:
+        _record_attempt(run_dir)
+    start = time.time()
+    try:
+        outputs = run_node(task["spec"], run_dir)
+        result = {"status": "ok", "outputs": outputs}
+    except StereoError as exc:
+        result = {"status": "error", "error": f"{type(exc).__name__}: {exc}"}
+    except Exception as exc:  # a bug or a crash in a node: stored with its traceback, the others go on
+        tb = traceback.format_exc(limit=8)
+        result = {"status": "error", "error": f"{type(exc).__name__}: {exc}\n{tb}"}
+    result["seconds"] = time.time() - start
+    result["host"] = socket.gethostname()
+    if rank0:
+        write_json_atomic(run_dir / RESULT_FILE, result)
+    if result["status"] != "ok":
+        print(result["error"], file=sys.stderr)
+    if lock is not None:
+        lock.close()
+    return 0 if result["status"] == "ok" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,264 @@
+"""The run graph: nodes of work with content keys.
+
+A node's key is a hash of everything that decides its result (model and arguments, the key of the model it
+starts from, each dataset's format, options and file-list fingerprint, the schedule, the seed, the protocol and
+the configuration's `revision`). Same key → the stored result is reused; changing one dataset recomputes only
+what depends on it. The code version (git commit, dirty flag) is recorded on every node but is not in its key:
+editing a docstring must not retrain 23 models. Kinds: pretrain, finetune, mix, evaluate, and synth (a
+pseudo-stereo source written by `stereo.pseudo`, whose output folder is the training set of its dependents).
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import subprocess
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig
+
+KINDS = ("synth", "pretrain", "finetune", "mix", "evaluate")
+TRAINING_KINDS = ("pretrain", "finetune", "mix")
+MODEL_ROLES = ("baseline", "single", "mix", "custom")
+
+
+@dataclass
+class PlanNode:
+    """One unit of work. `spec` is everything the job needs (plain data); `deps` are keys that must be done
+    first; role/label/datasets/k describe the row the node stands for in the experiment's tables."""
+
+    key: str
+    kind: str
+    name: str
+    spec: dict
+    deps: list[str]
+    role: str
+    label: str
+    datasets: list[str] = field(default_factory=list)
+    k: int | None = None
+    ranking_id: int | None = None
+    cost: float = 1.0                  # estimated duration, relative (critical-path priority)
+    gpus: int = 1                      # accelerators the node wants (trainings: the configured gpus)
+
+    def as_row(self) -> dict:
+        return {"key": self.key, "kind": self.kind, "name": self.name, "spec": self.spec, "deps": self.deps,
+                "role": self.role, "label": self.label, "datasets": self.datasets, "k": self.k,
+                "ranking_id": self.ranking_id}
+
+
+@dataclass
+class Plan:
+    nodes: dict[str, PlanNode] = field(default_factory=dict)
+
+    def add(self, node: PlanNode) -> PlanNode:
+        existing = self.nodes.get(node.key)
+        if existing is None:
+            self.nodes[node.key] = node
+            return node
+        return existing
+
+    def extend(self, other: "Plan") -> "Plan":
+        for n in other.nodes.values():
+            self.add(n)
+        return self
+
+    def __iter__(self):
+        return iter(self.nodes.values())
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    def select(self, pattern: str) -> list[PlanNode]:
+        """Nodes matching a key prefix, a name, a kind or a row label (`--rerun`)."""
+        return [n for n in self if n.key.startswith(pattern) or pattern in (n.name, n.kind, n.label)]
+
+    def descendants(self, keys: Iterable[str]) -> set[str]:
+        out = set(keys)
+        changed = True
+        while changed:
+            changed = False
+            for n in self:
+                if n.key not in out and any(d in out for d in n.deps):
+                    out.add(n.key)
+                    changed = True
+        return out
+
+
+def content_key(inputs: dict) -> str:
+    """The key of a node: sha256 of its inputs as canonical JSON (sorted keys), 20 hex digits."""
+    text = json.dumps(inputs, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+@functools.lru_cache(maxsize=1)
+def code_version() -> tuple[str | None, bool | None]:
+    """(git commit, dirty) of the checkout this program runs from; (None, None) outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                                timeout=10).stdout.strip() or None
+        if commit is None:
+            return None, None
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+        return commit, dirty
+    except (OSError, subprocess.SubprocessError):
+        return None, None
+
+
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:20]
+
+
+class Planner:
+    """Builds the nodes of one experiment. Fingerprints are computed once per dataset per planner."""
+
+    def __init__(self, config: ExperimentConfig):
+        self.config = config
+        self._identity: dict[str, dict] = {}
+        self._synth: dict[str, PlanNode] = {}
+
+    # ---------------------------------------------------------------------------------------- datasets
+    def synth_node(self, ds: DatasetConfig) -> PlanNode | None:
+        """The node that writes a pseudo-stereo source (a dataset with a `synth:` block), or None."""
+        if not ds.synth:
+            return None
+        if ds.name not in self._synth:
+            inputs = {"kind": "synth", "synth": dict(ds.synth), "format": ds.format, "revision": self.config.revision}
+            key = content_key(inputs)
+            self._synth[ds.name] = PlanNode(
+                key=key, kind="synth", name=f"synth:{ds.label}", deps=[], role="synth", label=ds.label,
+                datasets=[ds.name], spec={"kind": "synth", "dataset": ds.to_spec(), "synth": dict(ds.synth)},
+                cost=0.05 * self.config.schedule("finetune").iters, gpus=0)
+        return self._synth[ds.name]
+
+    def identity(self, ds: DatasetConfig) -> dict:
+        """What of a dataset decides a result: format, options and the fingerprint of its file list (not the
+        root: moving identical files elsewhere keeps every key)."""
+        if ds.name not in self._identity:
+            options = {k: v for k, v in ds.options.items() if k != "split"}
+            synth = self.synth_node(ds)
+            if synth is not None:
+                ident = {"format": ds.format, "options": options, "synth": synth.key}
+            else:
+                self.config.check_roots([ds])
+                ident = {"format": ds.format, "options": options, "fingerprint": ds.build().fingerprint()}
+            self._identity[ds.name] = ident
+        return self._identity[ds.name]
+
+    # ---------------------------------------------------------------------------------------- model nodes
+    def _training(self, kind: str, name: str, datasets: Sequence[DatasetConfig], init: PlanNode | None,
+                  role: str, label: str, k: int | None = None, ranking_id: int | None = None,
+                  schedule: str | None = None) -> PlanNode:
+        cfg = self.config
+        sched = cfg.schedule(schedule or kind)
+        synths = [s for s in (self.synth_node(d) for d in datasets) if s is not None]
+        inputs = {"kind": kind, "model": cfg.model.to_spec(), "init": init.key if init else None,
+                  "datasets": [self.identity(d) for d in datasets], "schedule": sched.to_spec(), "seed": cfg.seed,
+                  "revision": cfg.revision}
+        deps = ([init.key] if init else []) + [s.key for s in synths]
+        spec = {"kind": kind, "model": cfg.model.to_spec(), "init": init.key if init else None,
+                "datasets": [d.to_spec() for d in datasets],
+                "synth": {d.name: self.synth_node(d).key for d in datasets if d.synth},
+                "schedule": sched.to_spec(), "seed": cfg.seed}
+        return PlanNode(key=content_key(inputs), kind=kind, name=name, spec=spec, deps=deps, role=role, label=label,
+                        datasets=[d.name for d in datasets], k=k, ranking_id=ranking_id,
+                        cost=float(sched.iters) * sched.batch_size, gpus=cfg.executor.gpus)
+
+    def pretrain(self) -> PlanNode:
+        cfg = self.config
+        label = cfg.pretrain.label
+        if cfg.pretrain.checkpoint is not None:
+            ckpt = cfg.pretrain.checkpoint
+            if not ckpt.is_file():
+                raise ConfigError(f"pretrain.checkpoint {ckpt} does not exist", source=str(cfg.path),
+                                  key="pretrain.checkpoint")
+            inputs = {"kind": "pretrain", "model": cfg.model.to_spec(), "checkpoint": file_digest(ckpt)}
+            return PlanNode(key=content_key(inputs), kind="pretrain", name=f"pretrain:{label}",
+                            spec={"kind": "pretrain", "model": cfg.model.to_spec(), "checkpoint": str(ckpt)},
+                            deps=[], role="baseline", label=label, datasets=[], cost=1.0, gpus=0)
+        ds = cfg.pretrain.dataset
+        return self._training("pretrain", f"pretrain:{label}", [ds], None, role="baseline", label=label)
+
+    def finetune(self, ds: DatasetConfig, init: PlanNode) -> PlanNode:
+        return self._training("finetune", f"finetune:{ds.label}", [ds], init, role="single", label=ds.name)
+
+    def mix(self, datasets: Sequence[DatasetConfig], k: int, init: PlanNode, ranking_id: int | None) -> PlanNode:
+        return self._training("mix", f"mix:{k}", datasets, init, role="mix", label=f"MIX {k}", k=k,
+                              ranking_id=ranking_id)
+
+    def evaluations(self, model: PlanNode) -> list[PlanNode]:
+        """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists."""
+        cfg = self.config
+        out = []
+        short = model.label if model.role != "mix" else f"MIX{model.k}"
+        for b in cfg.benchmarks:
+            inputs = {"kind": "evaluate", "model": model.key, "benchmark": b.benchmark, "dataset": self.identity(b),
+                      "protocol": cfg.protocol, "revision": cfg.revision}
+            spec = {"kind": "evaluate", "model": cfg.model.to_spec(), "model_node": model.key, "dataset": b.to_spec(),
+                    "benchmark": b.benchmark, "metric": b.metric, "protocol": cfg.protocol,
+                    "save_predictions": b.benchmark in cfg.evaluation.save_predictions}
+            out.append(PlanNode(key=content_key(inputs), kind="evaluate", name=f"eval:{short}@{b.benchmark}",
+                                spec=spec, deps=[model.key], role="eval", label=f"{short}@{b.benchmark}",
+                                datasets=list(model.datasets),
+                                cost=0.02 * cfg.schedule("finetune").iters * cfg.schedule("finetune").batch_size,
+                                gpus=1 if cfg.executor.gpus else 0))
+        return out
+
+    # ---------------------------------------------------------------------------------------- plans
+    def _with_evals(self, plan: Plan, model: PlanNode) -> PlanNode:
+        for s in self._synth.values():
+            if s.key in model.deps:
+                plan.add(s)
+        model = plan.add(model)
+        for ev in self.evaluations(model):
+            plan.add(ev)
+        return model
+
+    def rank_plan(self) -> tuple[Plan, PlanNode, dict[str, PlanNode]]:
+        """Baseline + one fine-tune per training dataset, each evaluated on every benchmark.
+        Returns (plan, pretrain node, {dataset name: finetune node})."""
+        plan = Plan()
+        base = self._with_evals(plan, self.pretrain())
+        singles = {ds.name: self._with_evals(plan, self.finetune(ds, base)) for ds in self.config.train}
+        return plan, base, singles
+
+    def mix_plan(self, order: Sequence[str], up_to: int, ranking_id: int | None) -> tuple[Plan, list[PlanNode]]:
+        """MIX_k = the top-k datasets of `order` (best first), for k = 1..up_to, each evaluated everywhere."""
+        if up_to < 1:
+            raise ConfigError(f"--up-to must be at least 1, got {up_to}")
+        if up_to > len(order):
+            raise ConfigError(f"--up-to {up_to} is larger than the number of ranked datasets ({len(order)}: "
+                              f"{', '.join(order) or 'none'})")
+        plan = Plan()
+        base = self._with_evals(plan, self.pretrain())
+        datasets = [self.config.dataset(name) for name in order]
+        mixes = [self._with_evals(plan, self.mix(datasets[:k], k, base, ranking_id)) for k in range(1, up_to + 1)]
+        return plan, mixes
+
+
+def critical_path(plan: Plan, cost=None) -> dict[str, float]:
+    """For each node, the longest cost-weighted path from it to the end of the graph (its priority)."""
+    cost = cost or (lambda n: n.cost)
+    children: dict[str, list[str]] = {k: [] for k in plan.nodes}
+    for n in plan:
+        for d in n.deps:
+            if d in children:
+                children[d].append(n.key)
+    out: dict[str, float] = {}
+
+    def visit(key: str) -> float:
+        if key not in out:
+            out[key] = cost(plan.nodes[key]) + max((visit(c) for c in children[key]), default=0.0)
+        return out[key]
+
+    for key in plan.nodes:
+        visit(key)
+    return out
+

@@ -1,0 +1,152 @@
+"""The report's figures (matplotlib, object API with the Agg canvas: no pyplot state, no display needed).
+
+Each function writes `<stem>.<fmt>` for every requested format (PNG for Markdown, PDF for LaTeX) and returns
+the paths, or an empty list when the store holds nothing to draw.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from orchestrator.report.model import DatasetInfo, ReportData
+from orchestrator.report.tables import pick_baseline, rank_rows
+
+#: Histograms are cut where this share of the pixels is reached, so a long tail does not squash the plot.
+HISTOGRAM_MASS = 0.995
+
+
+def _save(fig: Figure, stem: Path, formats: tuple[str, ...]) -> list[Path]:
+    FigureCanvasAgg(fig)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    out = []
+    for f in formats:
+        path = stem.with_suffix("." + f)
+        fig.savefig(path, dpi=120, bbox_inches="tight")
+        out.append(path)
+    return out
+
+
+def disparity_histograms(datasets: list[DatasetInfo], stem: Path, formats=("png",)) -> list[Path]:
+    """One panel per dataset with a stored histogram: percentage of valid pixels per disparity bin."""
+    shown = [d for d in datasets if d.stats and (d.stats.get("histogram") or {}).get("counts")]
+    if not shown:
+        return []
+    cols = min(4, len(shown))
+    rows = math.ceil(len(shown) / cols)
+    fig = Figure(figsize=(3.4 * cols, 2.6 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
+    for ax, info in zip(axes.flat, shown):
+        hist = info.stats["histogram"]
+        edges = np.asarray(hist["edges"], float)
+        counts = np.asarray(hist["counts"], float)
+        percent = 100 * counts / max(counts.sum(), 1)
+        cut = int(np.searchsorted(np.cumsum(percent) / 100, HISTOGRAM_MASS)) + 1
+        cut = min(max(cut, 1), len(counts))
+        ax.bar(edges[:cut], percent[:cut], width=np.diff(edges)[:cut], align="edge",
+               color="tab:red" if info.role == "benchmark" else "tab:blue")
+        ax.set_title(f"{info.name}" + (" (test)" if info.role == "benchmark" else ""), fontsize=10)
+        ax.set_xlim(edges[0], edges[cut])
+        ax.set_xlabel("disparity (px)", fontsize=8)
+        ax.set_ylabel("% of pixels", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(shown):]:
+        ax.set_visible(False)
+    return _save(fig, stem, formats)
+
+
+def mix_curve(data: ReportData, stem: Path, formats=("png",)) -> list[Path]:
+    """Error of MIX_k against k: one line per benchmark and a thick one for the mean (measured mixes only);
+    the baseline's mean as a dashed reference."""
+    mixes = sorted((r for r in data.of_kind("mix", imported=False)), key=lambda r: r.k or len(r.datasets))
+    if not mixes:
+        return []
+    ks = [r.k or len(r.datasets) for r in mixes]
+    fig = Figure(figsize=(6.4, 4.0), layout="constrained")
+    ax = fig.subplots()
+    for b in data.benchmarks:
+        ys = [r.value(b) if r.value(b) is not None else np.nan for r in mixes]
+        ax.plot(ks, ys, marker="o", linewidth=1.2, label=data.label(b))
+    means = [r.mean(data.benchmarks) if r.mean(data.benchmarks) is not None else np.nan for r in mixes]
+    ax.plot(ks, means, marker="s", linewidth=2.8, color="black", label="Mean")
+    base = pick_baseline(data)
+    if base is not None and base.mean(data.benchmarks) is not None:
+        ax.axhline(base.mean(data.benchmarks), color="grey", linestyle="--", linewidth=1,
+                   label=f"{data.baseline_label} mean")
+    ax.set_xticks(ks)
+    ax.set_xlabel("k (number of top-ranked datasets in the mix)")
+    ax.set_ylabel("error (%)")
+    ax.set_title("MIX$_k$: zero-shot error against k")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncols=2)
+    return _save(fig, stem, formats)
+
+
+def read_disparity(path: Path) -> np.ndarray:
+    """A stored prediction: PFM, 16-bit PNG (disparity × 256, the KITTI convention) or NumPy."""
+    from stereo import io
+
+    suffix = path.suffix.lower()
+    if suffix == ".pfm":
+        return io.read_pfm(path)
+    if suffix == ".png":
+        return io.read_png16(path).astype(np.float32) / 256.0
+    return io.read_npy(path)
+
+
+def default_runs(data: ReportData, limit: int = 3) -> list[str]:
+    """The runs a qualitative grid shows by default: the baseline, the best single run, the best mix."""
+    names = []
+    base = pick_baseline(data)
+    if base is not None and not base.imported:
+        names.append(base.name)
+    for kind in ("single", "mix"):
+        ranked = [s for s in rank_rows(data.of_kind(kind, imported=False), data.benchmarks) if s.rank]
+        if ranked:
+            names.append(ranked[0].row.name)
+    return names[:limit]
+
+
+def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[str] | None = None,
+                     per_benchmark: int = 1) -> list[Path]:
+    """Rows: benchmark images predicted by every selected run; columns: the left image, then each run's
+    disparity with one colour scale per row (magma, near = bright)."""
+    from stereo import io
+
+    runs = runs or default_runs(data)
+    by_key = {(p.row, p.benchmark, p.image): p.path for p in data.predictions}
+    images = []
+    for b in data.benchmarks:
+        names = sorted({p.image for p in data.predictions if p.benchmark == b})
+        common = [n for n in names if all((r, b, n) in by_key for r in runs)]
+        images += [(b, n) for n in common[:per_benchmark]]
+    if not runs or not images:
+        return []
+    with_left = any((b, n) in data.left_images for b, n in images)
+    cols = len(runs) + int(with_left)
+    fig = Figure(figsize=(3.2 * cols, 2.2 * len(images)), layout="constrained")
+    axes = fig.subplots(len(images), cols, squeeze=False)
+    for i, (b, n) in enumerate(images):
+        preds = [read_disparity(Path(by_key[(r, b, n)])) for r in runs]
+        finite = np.concatenate([p[np.isfinite(p)].ravel() for p in preds])
+        vmin, vmax = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
+        j = 0
+        if with_left:
+            ax = axes[i, 0]
+            left = data.left_images.get((b, n))
+            if left is not None:
+                ax.imshow(io.read_image(left))
+            ax.set_title(f"{data.label(b)} {n}", fontsize=9)
+            j = 1
+        for r, pred in zip(runs, preds):
+            ax = axes[i, j]
+            ax.imshow(pred, cmap="magma", vmin=vmin, vmax=max(vmax, vmin + 1e-6))
+            ax.set_title(r if with_left else f"{r} — {data.label(b)} {n}", fontsize=9)
+            j += 1
+        for ax in axes[i]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    return _save(fig, stem, formats)

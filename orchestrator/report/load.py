@@ -1,0 +1,206 @@
+"""Fill a `ReportData` from the store: the one place that knows the store's schema on the report's side.
+
+Rows come from the experiment's node links (role baseline/single/mix/custom, label, datasets, k) and the done
+evaluations of those nodes under the experiment's protocol; imported rows from the imported results; dataset
+metadata from the configuration stored with the experiment and measured statistics from its dataset stats.
+Per-image metrics (for `--ci`) and prediction files (for the qualitative figure) are read only when asked.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+
+from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow
+from orchestrator.report.render import ReportError
+
+ROW_ROLES = ("baseline", "single", "mix", "custom")
+
+
+def _config_datasets(config: dict) -> list[DatasetInfo]:
+    """The configured datasets (pretraining, training, benchmarks) with label and metadata, config order."""
+    out: list[DatasetInfo] = []
+    pre = (config.get("pretrain") or {}).get("dataset")
+    entries = ([(pre, "pretrain")] if isinstance(pre, dict) else []) + \
+        [(d, "train") for d in config.get("train") or [] if isinstance(d, dict)] + \
+        [(d, "benchmark") for d in config.get("benchmarks") or [] if isinstance(d, dict)]
+    for d, role in entries:
+        if d.get("name"):
+            out.append(DatasetInfo(name=str(d["name"]), label=d.get("label"), role=role,
+                                   meta=dict(d.get("metadata") or {})))
+    return out
+
+
+def _model_name(spec: Any, config: dict) -> str | None:
+    model = spec.get("model") if isinstance(spec, dict) else None
+    if isinstance(model, dict) and model.get("name"):
+        return str(model["name"])
+    if isinstance(model, str):
+        return model
+    cfg_model = config.get("model")
+    return str(cfg_model.get("name")) if isinstance(cfg_model, dict) and cfg_model.get("name") else None
+
+
+def _rows(store, exp, benchmarks: list[str], roles=ROW_ROLES) -> tuple[list[ResultRow], dict]:
+    """Measured rows of one experiment, and {evaluation id: (row, evaluation)} for per-image reads."""
+    links = [link for link in store.links(exp.id) if link.role in roles]
+    if not links:
+        return [], {}
+    nodes = {n.key: n for n in store.nodes([link.node_key for link in links])}
+    by_model: dict[str, dict[str, Any]] = {}
+    for ev in store.evaluations([link.node_key for link in links]):
+        if ev.protocol == exp.protocol and ev.benchmark in benchmarks:
+            by_model.setdefault(ev.model_key, {})[ev.benchmark] = ev
+    config = exp.config or {}
+    rows, evaluations = [], {}
+    for link in sorted(links, key=lambda x: (ROW_ROLES.index(x.role), x.k or 0, x.label)):
+        evs = by_model.get(link.node_key, {})
+        node = nodes.get(link.node_key)
+        row = ResultRow(name=link.label, kind=link.role, datasets=list(link.datasets or []), k=link.k,
+                        metrics={b: evs[b].value for b in benchmarks if b in evs}, node=link.node_key,
+                        model=_model_name(node.spec if node else None, config))
+        rows.append(row)
+        evaluations.update({ev.id: (row, ev) for ev in evs.values()})
+    return rows, evaluations
+
+
+def _imported(store) -> list[ResultRow]:
+    return [ResultRow(name=r.name, kind=r.kind, datasets=list(r.datasets or []), metrics=dict(r.metrics or {}),
+                      k=len(r.datasets or []) if r.kind == "mix" else None, imported=True, source=r.source or None)
+            for r in store.imported()]
+
+
+def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single")) -> None:
+    """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark."""
+    from orchestrator.store import ImageMetric
+
+    wanted = {i: (row, ev) for i, (row, ev) in evaluations.items() if row.kind in roles}
+    values: dict[int, dict[str, float]] = {i: {} for i in wanted}
+    ids = list(wanted)
+    with store.session() as s:
+        for start in range(0, len(ids), 500):
+            chunk = ids[start:start + 500]
+            q = select(ImageMetric.evaluation_id, ImageMetric.image, ImageMetric.metrics).where(
+                ImageMetric.evaluation_id.in_(chunk))
+            for eid, image, metrics in s.execute(q):
+                v = (metrics or {}).get(wanted[eid][1].metric)
+                values[eid][image] = float(v) if v is not None else np.nan
+    for b in data.benchmarks:
+        names = sorted({n for i, (_, ev) in wanted.items() if ev.benchmark == b for n in values[i]})
+        if not names:
+            continue
+        data.images[b] = names
+        for i, (row, ev) in wanted.items():
+            if ev.benchmark == b and values[i]:
+                row.per_image[b] = np.array([values[i].get(n, np.nan) for n in names], float)
+
+
+def _predictions(store, data: ReportData, evaluations: dict) -> None:
+    """Prediction files of the experiment's evaluations, and the left images of the benchmark samples."""
+    from orchestrator.store import Node, Prediction as StoredPrediction
+
+    ids = list(evaluations)
+    found = []
+    with store.session() as s:
+        for start in range(0, len(ids), 500):
+            q = select(StoredPrediction.evaluation_id, StoredPrediction.image, StoredPrediction.path).where(
+                StoredPrediction.evaluation_id.in_(ids[start:start + 500]))
+            found += list(s.execute(q))
+        eval_specs = {}
+        keys = list({evaluations[eid][1].node_key for eid, _, _ in found})
+        for start in range(0, len(keys), 500):
+            q = select(Node.key, Node.spec).where(Node.key.in_(keys[start:start + 500]))
+            eval_specs.update(dict(s.execute(q).all()))
+    for eid, image, path in found:
+        row, ev = evaluations[eid]
+        data.predictions.append(Prediction(row=row.name, benchmark=ev.benchmark, image=image, path=Path(path)))
+    _left_images(data, {evaluations[eid][1].benchmark: eval_specs.get(evaluations[eid][1].node_key)
+                        for eid, _, _ in found})
+
+
+def _left_images(data: ReportData, specs: dict[str, Any]) -> None:
+    """Best effort: the left image of each predicted benchmark sample, from the evaluation's dataset spec.
+    A benchmark whose root is gone keeps its predictions; the figure then shows no left image."""
+    from stereo.datasets import build_dataset
+    from stereo.errors import StereoError
+
+    for benchmark, spec in specs.items():
+        ds = (spec or {}).get("dataset") or {}
+        if not ds.get("format") or not ds.get("root"):
+            continue
+        options = {k: v for k, v in (ds.get("options") or {}).items() if v is not None}
+        if options.get("split"):
+            options["split"] = Path(options["split"])
+        try:
+            dataset = build_dataset(ds["format"], ds["root"], name=ds.get("name"), subset=True, **options)
+        except (StereoError, OSError, TypeError):
+            continue
+        wanted = {p.image for p in data.predictions if p.benchmark == benchmark}
+        for files in dataset.files:
+            if files.name in wanted:
+                data.left_images[(benchmark, files.name)] = Path(files.left)
+
+
+def load_report_data(store, experiment: str | None = None, *, benchmarks: list[str] | None = None,
+                     per_image: bool = False, predictions: bool = True) -> ReportData:
+    """The report of `experiment` (default: the most recently updated one) from `store` (an open `Store`).
+
+    `benchmarks` restricts and orders the columns (default: the experiment's). Raises `ReportError` when the
+    store holds no such experiment."""
+    exp = store.experiment(experiment)
+    if exp is None:
+        known = ", ".join(e.name for e in store.experiments()) or "none"
+        what = f"no experiment named {experiment!r}" if experiment else "no experiment"
+        raise ReportError(f"store {store.url} holds {what} (experiments: {known}); run `orchestrate rank` first")
+    config = exp.config or {}
+    bench = list(exp.benchmarks or [])
+    if benchmarks:
+        unknown = [b for b in benchmarks if b not in bench]
+        if unknown:
+            raise ReportError(f"experiment {exp.name!r} has no benchmark {', '.join(unknown)} "
+                              f"(configured: {', '.join(bench)})")
+        bench = list(benchmarks)
+    rows, evaluations = _rows(store, exp, bench)
+    datasets = _config_datasets(config)
+    stats = store.dataset_stats(exp.id)
+    for info in datasets:
+        info.stats = stats.get(info.name)
+    names = {d.name for d in datasets}
+    datasets += [DatasetInfo(name=n, stats=s) for n, s in stats.items() if n not in names]
+    data = ReportData(experiment=exp.name, protocol=exp.protocol, benchmarks=bench,
+                      rows=rows + _imported(store), datasets=datasets,
+                      baseline_label=str((config.get("pretrain") or {}).get("label") or "SF"))
+    for other in store.experiments():
+        if other.id == exp.id:
+            data.model_runs += [r for r in rows if r.kind in ("baseline", "mix")]
+        else:
+            data.model_runs += _rows(store, other, bench, roles=("baseline", "mix"))[0]
+    _groups(data)
+    if per_image:
+        _per_image(store, data, evaluations)
+    if predictions:
+        _predictions(store, data, evaluations)
+    return data
+
+
+def _groups(data: ReportData) -> None:
+    """Generic tables: single runs grouped by their dataset's `group` metadata (e.g. pseudo-stereo sources),
+    and the custom runs (e.g. labelled + pseudo combinations)."""
+    from orchestrator.report.model import RowGroup
+
+    by_group: dict[str, list[ResultRow]] = {}
+    for r in data.rows:
+        info = data.dataset(r.datasets[0]) if r.kind == "single" and r.datasets else None
+        group = info.meta.get("group") if info else None
+        if group:
+            by_group.setdefault(str(group), []).append(r)
+    for name, rows in by_group.items():
+        columns = [(h, key) for h, key in (("In", "indoor"), ("Out", "outdoor"), ("Images", "images"))
+                   if any(key in (data.dataset(r.datasets[0]).meta) for r in rows)]
+        data.groups.append(RowGroup(key=name.lower().replace(" ", "-"), title=f"Training sources: {name}",
+                                    rows=rows, columns=columns))
+    custom = data.of_kind("custom")
+    if custom:
+        data.groups.append(RowGroup(key="custom", title="Custom training sets", rows=custom))

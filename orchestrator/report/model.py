@@ -1,0 +1,141 @@
+"""The plain data a report is rendered from.
+
+`ReportData` is filled from the store by `orchestrator.report.load`, or by hand in tests: the renderers never
+touch the database, so every table can be checked against a small hand-made example.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Short column labels of the paper for the four benchmarks; other benchmark ids are shown as they are.
+BENCHMARK_LABELS = {"kitti12": "K12", "kitti15": "K15", "middlebury": "Midd", "eth3d": "E3D"}
+
+#: Kinds a result row may have. Imported rows keep their own kind and carry `imported=True`.
+ROW_KINDS = ("baseline", "single", "mix", "custom", "method")
+
+
+@dataclass
+class ResultRow:
+    """One trained model's (or one published method's) headline metric per benchmark.
+
+    `metrics[b]` is None (or absent) where benchmark b has no result. `per_image[b]` holds the headline metric
+    of every image of benchmark b, aligned with `ReportData.images[b]` (NaN where the image was not scored).
+    """
+
+    name: str
+    kind: str
+    datasets: list[str] = field(default_factory=list)
+    metrics: dict[str, float | None] = field(default_factory=dict)
+    k: int | None = None
+    imported: bool = False
+    source: str | None = None
+    node: str | None = None
+    model: str | None = None
+    per_image: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def value(self, benchmark: str) -> float | None:
+        """The unrounded metric, or None when missing or not finite."""
+        v = self.metrics.get(benchmark)
+        if v is None:
+            return None
+        v = float(v)
+        return v if np.isfinite(v) else None
+
+    def mean(self, benchmarks: list[str]) -> float | None:
+        """Mean over `benchmarks` of the unrounded values; None unless every benchmark has a value."""
+        values = [self.value(b) for b in benchmarks]
+        if not values or any(v is None for v in values):
+            return None
+        return float(sum(values) / len(values))
+
+
+@dataclass
+class DatasetInfo:
+    """A dataset as the report describes it: name, short label, role, configured metadata, measured stats.
+
+    `meta` holds the descriptive fields of the configuration (venue, indoor, outdoor, dynamic, video, dense,
+    weather, accuracy, diversity, type, baseline, focal_length, group...). `stats` is the JSON object of
+    `orchestrate datasets stats --json` (resolutions, valid_pixels, disparity, histogram), or None.
+    """
+
+    name: str
+    label: str | None = None
+    role: str = "train"  # train | benchmark | pretrain
+    meta: dict[str, Any] = field(default_factory=dict)
+    stats: dict[str, Any] | None = None
+
+    @property
+    def short(self) -> str:
+        return self.label or self.name
+
+
+@dataclass
+class RowGroup:
+    """A generic table over some runs (pseudo-stereo sources, ablations): title, rows, extra metadata columns.
+
+    `columns` are `(header, meta key)` pairs read from the metadata of each row's first dataset.
+    """
+
+    key: str
+    title: str
+    rows: list[ResultRow]
+    columns: list[tuple[str, str]] = field(default_factory=list)
+
+
+@dataclass
+class Prediction:
+    """A stored prediction file of one run on one benchmark image (for the qualitative figure)."""
+
+    row: str
+    benchmark: str
+    image: str
+    path: Path
+
+
+@dataclass
+class ReportData:
+    """Everything one report shows. `benchmarks` gives the column order; `rows` the experiment's measured and
+    imported rows; `model_runs` the baseline and mix runs of every model in the store (other experiments too),
+    for the per-model strategy table (empty: `rows` are used)."""
+
+    experiment: str
+    protocol: str
+    benchmarks: list[str]
+    rows: list[ResultRow] = field(default_factory=list)
+    datasets: list[DatasetInfo] = field(default_factory=list)
+    model_runs: list[ResultRow] = field(default_factory=list)  # baseline and mix runs of every model in the store
+    baseline_label: str = "SF"
+    model_groups: dict[str, str] = field(default_factory=dict)
+    groups: list[RowGroup] = field(default_factory=list)
+    images: dict[str, list[str]] = field(default_factory=dict)
+    predictions: list[Prediction] = field(default_factory=list)
+    left_images: dict[tuple[str, str], Path] = field(default_factory=dict)
+
+    def label(self, benchmark: str) -> str:
+        return BENCHMARK_LABELS.get(benchmark, benchmark)
+
+    def dataset(self, name: str) -> DatasetInfo | None:
+        for d in self.datasets:
+            if d.name == name:
+                return d
+        return None
+
+    def short(self, name: str) -> str:
+        """The short label of a dataset (FSD, SC, ...), or its name when none is configured."""
+        d = self.dataset(name)
+        return d.short if d is not None else name
+
+    def of_kind(self, kind: str, *, imported: bool | None = None) -> list[ResultRow]:
+        return [r for r in self.rows if r.kind == kind and (imported is None or r.imported == imported)]
+
+    def models(self, rows: list[ResultRow] | None = None) -> list[str]:
+        """The models of measured runs (of `rows`, default this experiment's), in first-seen order."""
+        seen: list[str] = []
+        for r in self.rows if rows is None else rows:
+            if not r.imported and r.model and r.model not in seen:
+                seen.append(r.model)
+        return seen

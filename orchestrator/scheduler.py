@@ -1,0 +1,366 @@
+"""The scheduler: claims ready nodes in the store, hands them to an executor, records what they produce.
+
+Why leases: several orchestrators may share one store (a second terminal, a second host). A node is taken by a
+conditional UPDATE that only one of them can win; the winner renews its lease with heartbeats, and a node
+whose orchestrator died is taken over once its lease expires (at once when the dead owner was on this host).
+Ready nodes are dispatched longest-remaining-path first (critical-path list scheduling), so evaluations start
+as soon as their checkpoint exists while other trainings go on. A failed node is stored with its error and only
+its dependents wait; Ctrl-C stops the children, marks their nodes interrupted and leaves the store consistent.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+from orchestrator.executors.base import Executor, Job, JobState, Task
+from orchestrator.plan import Plan, PlanNode, code_version, critical_path
+from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store
+
+
+@dataclass
+class RunReport:
+    """What one scheduler run achieved: keys done (by anyone), failed (with errors), blocked by a failure."""
+
+    done: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    blocked: list[str] = field(default_factory=list)
+    ran: list[str] = field(default_factory=list)        # nodes this orchestrator executed
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if not self.failed and not self.blocked else 1
+
+
+def new_owner() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def _owner_dead(owner: str | None) -> bool:
+    """True when `owner` (host:pid:nonce) was an orchestrator on this host that no longer runs."""
+    if not owner:
+        return False
+    try:
+        host, pid, _ = owner.split(":")
+        pid_n = int(pid)
+    except ValueError:
+        return False
+    if host != socket.gethostname() or pid_n == os.getpid():
+        return False
+    try:
+        os.kill(pid_n, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    try:
+        return Path(f"/proc/{pid_n}/stat").read_text().split(")")[-1].split()[0] == "Z"
+    except OSError:
+        return False
+
+
+def reset_nodes(store: Store, plan: Plan, patterns: Iterable[str], runs_dir: Path) -> list[str]:
+    """`--rerun`: the nodes matching each pattern (key prefix, name, kind or label) and everything that depends
+    on them go back to pending with their run folders removed. Returns the keys reset."""
+    from stereo.errors import StereoError
+    chosen: set[str] = set()
+    for pattern in patterns:
+        found = plan.select(pattern)
+        if not found:
+            raise StereoError(f"--rerun {pattern!r} matches no node of this plan (give a key prefix, a node name "
+                              f"such as finetune:FSD, a kind such as evaluate, or a row label)")
+        chosen.update(n.key for n in found)
+    keys = sorted(plan.descendants(chosen))
+    busy = [n.name for n in store.nodes(keys) if n.state == RUNNING]
+    if busy:
+        raise StereoError(f"--rerun: {', '.join(busy)} is running now; stop it first")
+    store.reset(keys)
+    for key in keys:
+        shutil.rmtree(runs_dir / key, ignore_errors=True)
+    return keys
+
+
+class Display:
+    """Live progress on stderr: an overall bar and one line per running node (iteration, loss, it/s, ETA from
+    the run's log.jsonl); plain event lines when stderr is not a terminal."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        self.enabled = enabled
+        self.total = total
+        self._bars: dict[str, object] = {}
+        self._overall = None
+        self._last = 0.0
+        self.tty = enabled and sys.stderr.isatty()
+        if self.tty:
+            from orchestrator.cli.common import progress
+            self._overall = progress(total=total, desc="nodes", unit="node", position=0, leave=True, disable=False)
+
+    def event(self, text: str) -> None:
+        if not self.enabled:
+            return
+        if self.tty:
+            from tqdm import tqdm
+            tqdm.write(text, file=sys.stderr)
+        else:
+            print(text, file=sys.stderr, flush=True)
+
+    def update(self, done: int, running: dict[str, tuple[PlanNode, Path]], force: bool = False) -> None:
+        if not self.tty:
+            return
+        now = time.monotonic()
+        if not force and now - self._last < 0.5:
+            return
+        self._last = now
+        self._overall.n = done
+        self._overall.refresh()
+        from orchestrator.cli.common import progress
+        for key in [k for k in self._bars if k not in running]:
+            self._bars.pop(key).close()
+        for i, (key, (node, run_dir)) in enumerate(running.items()):
+            bar = self._bars.get(key)
+            total = int(node.spec.get("schedule", {}).get("iters", 0)) or None
+            if bar is None:
+                bar = self._bars[key] = progress(total=total, desc=node.name, position=i + 1, leave=False,
+                                                 disable=False, bar_format="{desc} {bar:20} {n_fmt}/{total_fmt} "
+                                                                           "{postfix}")
+            rec = last_log_record(run_dir)
+            if rec:
+                bar.n = int(rec.get("iter", 0))
+                parts = [f"loss {rec['loss']:.3f}" if isinstance(rec.get("loss"), (int, float)) else "",
+                         f"{rec['it_s']:.2f} it/s" if isinstance(rec.get("it_s"), (int, float)) else "",
+                         f"ETA {format_seconds(rec['eta_s'])}" if isinstance(rec.get("eta_s"), (int, float)) else ""]
+                bar.set_postfix_str("  ".join(p for p in parts if p), refresh=False)
+            bar.refresh()
+
+    def close(self) -> None:
+        for bar in self._bars.values():
+            bar.close()
+        self._bars.clear()
+        if self._overall is not None:
+            self._overall.close()
+
+
+def format_seconds(s: float) -> str:
+    s = int(max(0, s))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+
+def last_log_record(run_dir: Path) -> dict | None:
+    """The last complete line of a run's log.jsonl (iter, loss, it_s, eta_s), or None."""
+    path = Path(run_dir) / "log.jsonl"
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            size = fh.tell()
+            fh.seek(max(0, size - 4096))
+            lines = fh.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        try:
+            return json.loads(line)
+        except ValueError:
+            continue
+    return None
+
+
+def evaluation_record(node: PlanNode | dict, outputs: dict) -> dict:
+    """What the store keeps of an evaluate node's outputs (headline value of the configured metric)."""
+    spec = node.spec if isinstance(node, PlanNode) else node["spec"]
+    ev = outputs["evaluation"]
+    metric = spec.get("metric") or ev["metric"]
+    value = ev["value"] if ev.get("metric") == metric else (ev.get("mean") or {}).get(metric)
+    return {"model_key": spec["model_node"], "benchmark": spec["benchmark"], "dataset": spec["dataset"]["name"],
+            "protocol": ev.get("protocol", spec.get("protocol")), "metric": metric, "value": value,
+            "mean": ev.get("mean") or {}, "images": ev.get("images") or [], "predictions": ev.get("predictions")}
+
+
+class Scheduler:
+    """Runs a plan to completion against a store with an executor. One instance per orchestrator process."""
+
+    def __init__(self, store: Store, executor: Executor, runs_dir: Path, *, owner: str | None = None,
+                 lease_seconds: float = 60.0, heartbeat_seconds: float | None = None, retry_failed: bool = False,
+                 poll_seconds: float = 0.1, display: bool = True, clock: Callable[[], float] = time.time):
+        self.store, self.executor = store, executor
+        self.runs_dir = Path(runs_dir)
+        self.owner = owner or new_owner()
+        self.lease = lease_seconds
+        self.heartbeat_every = heartbeat_seconds or max(0.05, lease_seconds / 4)
+        self.retry_failed = retry_failed
+        self.poll = poll_seconds
+        self.show = display
+        self.clock = clock
+        self.running: dict[str, Job] = {}
+        self._attempted: set[str] = set()
+
+    # -------------------------------------------------------------------------------------------- helpers
+    def _task(self, node: PlanNode) -> Task:
+        inputs = {n.key: (n.result or {}).get("outputs", {}) for n in self.store.nodes(node.deps)}
+        spec = dict(node.spec, inputs=inputs)
+        return Task(key=node.key, kind=node.kind, name=node.name, spec=spec, run_dir=(self.runs_dir / node.key).resolve(),
+                    gpus=node.gpus)
+
+    def _record(self, node: PlanNode, job: Job, display: Display) -> None:
+        state = job.state()
+        if state == JobState.CANCELLED:
+            return
+        res = job.result()
+        seconds = res.get("seconds")
+        if res.get("status") == "ok":
+            outputs = res.get("outputs") or {}
+            evaluation = evaluation_record(node, outputs) if node.kind == "evaluate" else None
+            if self.store.finish(node.key, self.owner, DONE, result=res, evaluation=evaluation, seconds=seconds):
+                extra = ""
+                if evaluation is not None and evaluation["value"] is not None:
+                    extra = f": {evaluation['metric']} {evaluation['value']:.2f}"
+                display.event(f"done    {node.name} ({format_seconds(seconds or 0)}){extra}")
+        else:
+            error = str(res.get("error") or "unknown error")
+            if self.store.finish(node.key, self.owner, FAILED, result=res, error=error, seconds=seconds):
+                display.event(f"FAILED  {node.name}: {error.splitlines()[0] if error else ''}")
+
+    def _start(self, node: PlanNode, info, display: Display) -> bool:
+        """Claim and start `node`; False when another orchestrator won it."""
+        dead = info.lease_owner if (info.state == RUNNING and _owner_dead(info.lease_owner)) else None
+        commit, dirty = code_version()
+        if not self.store.claim(node.key, self.owner, self.lease, host=socket.gethostname(),
+                                retry_failed=self.retry_failed and node.key not in self._attempted,
+                                code=(commit, dirty), dead_owner=dead):
+            return False
+        self._attempted.add(node.key)
+        task = self._task(node)
+        job = None
+        if info.state == RUNNING and info.job_id:  # taken over from a dead orchestrator: its job may live on
+            job = self.executor.attach(info.job_id, task)
+            if job is not None:
+                display.event(f"attach  {node.name} (job {job.job_id})")
+        if job is None:
+            try:
+                job = self.executor.submit(task)
+            except Exception as exc:
+                self.store.finish(node.key, self.owner, FAILED, error=f"cannot start the job: {exc}")
+                display.event(f"FAILED  {node.name}: cannot start the job: {exc}")
+                return True
+            display.event(f"start   {node.name}" + (f" (attempt {info.attempts + 1})" if info.attempts else ""))
+        self.store.set_job(node.key, self.owner, job.job_id, str(task.run_dir))
+        self.running[node.key] = job
+        return True
+
+    # -------------------------------------------------------------------------------------------- the loop
+    def run(self, plan: Plan) -> RunReport:
+        """Run every node of `plan` that is not done (by this or another orchestrator); returns the report."""
+        display = Display(len(plan), enabled=self.show)
+        previous = signal.getsignal(signal.SIGTERM)
+        if hasattr(signal, "SIGTERM") and _main_thread():
+            signal.signal(signal.SIGTERM, _terminate)
+        try:
+            return self._loop(plan, display)
+        except BaseException:
+            self._stop_all(display)
+            raise
+        finally:
+            display.close()
+            if _main_thread():
+                signal.signal(signal.SIGTERM, previous)
+
+    def _loop(self, plan: Plan, display: Display) -> RunReport:
+        priority = critical_path(plan)
+        order = sorted(plan.nodes, key=lambda k: (-priority[k], k))
+        ran: list[str] = []
+        last_beat = 0.0
+        while True:
+            for key, job in list(self.running.items()):
+                if job.done():
+                    self._record(plan.nodes[key], job, display)
+                    ran.append(key)
+                    del self.running[key]
+            now = time.monotonic()
+            if self.running and now - last_beat >= self.heartbeat_every:
+                kept = self.store.heartbeat(list(self.running), self.owner, self.lease)
+                for key in [k for k in self.running if k not in kept]:  # our lease was taken: stop duplicating
+                    display.event(f"lost    {plan.nodes[key].name}: another orchestrator took it over")
+                    self.running.pop(key).cancel()
+                last_beat = now
+            info = {n.key: n for n in self.store.nodes(list(plan.nodes))}
+            blocked = self._blocked(plan, info)
+            started = False
+            for key in order:
+                if key in self.running or key in blocked:
+                    continue
+                n = info[key]
+                if not self._claimable(n):
+                    continue
+                node = plan.nodes[key]
+                if not all(info[d].state == DONE for d in node.deps if d in info):
+                    continue
+                if not self.executor.free_for(self._probe(node)):
+                    continue
+                started |= self._start(node, n, display)
+            done = sum(1 for n in info.values() if n.state == DONE)
+            display.update(done, {k: (plan.nodes[k], self.runs_dir / k) for k in self.running})
+            if started:
+                continue
+            if not self.running and self._finished(plan, info, blocked):
+                report = RunReport(ran=ran)
+                for key in plan.nodes:
+                    n = info[key]
+                    if n.state == DONE:
+                        report.done.append(key)
+                    elif key in blocked:
+                        report.blocked.append(key)
+                    else:
+                        report.failed[key] = n.error or n.state
+                display.update(done, {}, force=True)
+                return report
+            time.sleep(self.poll)
+
+    def _probe(self, node: PlanNode) -> Task:
+        return Task(key=node.key, kind=node.kind, name=node.name, spec={}, run_dir=self.runs_dir / node.key,
+                    gpus=node.gpus)
+
+    def _claimable(self, n) -> bool:
+        if n.state in (PENDING, INTERRUPTED):
+            return True
+        if n.state == FAILED:
+            return self.retry_failed and n.key not in self._attempted
+        if n.state == RUNNING:
+            return (n.lease_expires is not None and n.lease_expires < self.clock()) or _owner_dead(n.lease_owner)
+        return False
+
+    def _final_failure(self, n) -> bool:
+        return n.state == FAILED and not (self.retry_failed and n.key not in self._attempted)
+
+    def _blocked(self, plan: Plan, info: dict) -> set[str]:
+        """Nodes that cannot run because a node they depend on failed for good."""
+        failed = {k for k, n in info.items() if self._final_failure(n)}
+        return plan.descendants(failed) - failed
+
+    def _finished(self, plan: Plan, info: dict, blocked: set[str]) -> bool:
+        return all(info[k].state == DONE or k in blocked or self._final_failure(info[k]) for k in plan.nodes)
+
+    def _stop_all(self, display: Display) -> None:
+        """Ctrl-C / SIGTERM: stop our jobs and mark their nodes interrupted (their checkpoints stay)."""
+        for key, job in list(self.running.items()):
+            try:
+                job.cancel()
+            finally:
+                self.store.release(key, self.owner, INTERRUPTED, error="interrupted")
+                display.event(f"stopped {job.task.name} (interrupted; it resumes on the next run)")
+        self.running.clear()
+
+
+def _main_thread() -> bool:
+    import threading
+    return threading.current_thread() is threading.main_thread()
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt

@@ -1,0 +1,202 @@
+"""Readers (and the writers the project needs) for every image and disparity encoding of the stereo datasets.
+
+Decoding goes through OpenCV (`cv2.imread`, which expands palette PNGs itself) because it is the fastest
+decoder available; only the file-level checks (missing, truncated JPEG, bad PFM header) are done here.
+Every failure raises `FormatError(path, ...)`; readers return raw decoded values, and the dataset families
+apply their own invalid-value conventions on top.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from stereo.errors import FormatError
+
+__all__ = ["read_image", "read_gray", "read_png16", "write_png16", "read_pfm", "write_pfm",
+           "read_sintel_disparity", "read_fsd_disparity", "read_npy", "read_dsp5", "read_float16_png",
+           "read_raw"]
+
+_COLOR_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.11 decodes straight to RGB
+_JPEG_SUFFIXES = {".jpg", ".jpeg"}
+
+
+def _existing(path) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "file not found" if not path.exists() else "not a regular file")
+    return path
+
+
+def _check_jpeg_complete(path: Path) -> None:
+    """OpenCV returns a half-grey image for a truncated JPEG (only a warning): insist on the end marker."""
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        size = fh.tell()
+        fh.seek(max(0, size - 64))
+        tail = fh.read()
+    if b"\xff\xd9" not in tail:
+        raise FormatError(path, "truncated JPEG (no end-of-image marker)")
+
+
+def _imread(path, flags: int) -> np.ndarray:
+    path = _existing(path)
+    if path.suffix.lower() in _JPEG_SUFFIXES:
+        _check_jpeg_complete(path)
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise FormatError(path, "cannot be decoded as an image (truncated, corrupt or not an image)")
+    return img
+
+
+def read_image(path) -> np.ndarray:
+    """H×W×3 uint8 RGB from any 8/16-bit PNG or JPEG (grey, RGBA and palette images converted)."""
+    if _COLOR_RGB is not None:
+        img = _imread(path, _COLOR_RGB)
+    else:
+        img = _imread(path, cv2.IMREAD_COLOR)
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if img.dtype != np.uint8:  # IMREAD_COLOR keeps 8 bits; guard against exotic builds
+        img = (img >> 8).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
+    return img
+
+
+def read_gray(path) -> np.ndarray:
+    """H×W uint8 grey (masks): colour and palette images are converted to luminance."""
+    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = cv2.cvtColor(img, code)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    return img
+
+
+def read_raw(path) -> np.ndarray:
+    """Decoded pixels as stored (no colour conversion, no depth reduction), channels in BGR(A) order."""
+    return _imread(path, cv2.IMREAD_UNCHANGED)
+
+
+def read_png16(path) -> np.ndarray:
+    """H×W uint16 from a single-channel 16-bit PNG (KITTI, InStereo2K, CREStereo, depth maps)."""
+    img = read_raw(path)
+    if img.ndim != 2 or img.dtype != np.uint16:
+        kind = f"{img.shape[2] if img.ndim == 3 else 1}-channel {img.dtype.itemsize * 8}-bit"
+        raise FormatError(path, f"expected a single-channel 16-bit PNG, got a {kind} image")
+    return img
+
+
+def write_png16(path, arr: np.ndarray) -> None:
+    """Write an H×W uint16 array losslessly (values outside 0..65535 are a caller bug: refused)."""
+    arr = np.asarray(arr)
+    if arr.ndim != 2 or arr.dtype != np.uint16:
+        raise ValueError(f"write_png16 needs an H×W uint16 array, got {arr.shape} {arr.dtype}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), arr):
+        raise FormatError(path, "cannot be written")
+
+
+def read_float16_png(path) -> np.ndarray:
+    """float32 from a uint16 PNG whose pixels are the bits of float16 values (Dynamic Replica depth)."""
+    return read_png16(path).view(np.float16).astype(np.float32)
+
+
+def read_sintel_disparity(path) -> np.ndarray:
+    """MPI Sintel RGB disparity: R*4 + G/2**6 + B/2**14 (channels in RGB order)."""
+    img = read_raw(path)
+    if img.ndim != 3 or img.shape[2] < 3 or img.dtype != np.uint8:
+        raise FormatError(path, "expected an 8-bit RGB PNG (Sintel disparity encoding)")
+    b, g, r = (img[..., c].astype(np.float32) for c in range(3))
+    return r * 4.0 + g / 2 ** 6 + b / 2 ** 14
+
+
+def read_fsd_disparity(path) -> np.ndarray:
+    """FoundationStereo RGB-packed disparity: (R*255*255 + G*255 + B) / 1000 (base 255, not 256)."""
+    img = read_raw(path)
+    if img.ndim != 3 or img.shape[2] < 3 or img.dtype != np.uint8:
+        raise FormatError(path, "expected an 8-bit RGB PNG (FoundationStereo disparity encoding)")
+    b, g, r = (img[..., c].astype(np.float32) for c in range(3))
+    return (r * (255.0 * 255.0) + g * 255.0 + b) / 1000.0
+
+
+def read_npy(path) -> np.ndarray:
+    """A float32 array from a NumPy .npy file (no pickles)."""
+    path = _existing(path)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise FormatError(path, f"not a readable .npy array ({exc})") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise FormatError(path, "expected a numeric .npy array")
+    return np.squeeze(arr).astype(np.float32, copy=False) if arr.ndim > 2 else arr.astype(np.float32, copy=False)
+
+
+def read_dsp5(path, key: str = "disparity") -> np.ndarray:
+    """Spring disparity: HDF5 dataset `key`, float32 at the file's (2x image) resolution."""
+    path = _existing(path)
+    try:
+        import h5py
+    except ImportError:
+        raise FormatError(path, "reading Spring .dsp5 files needs h5py: pip install h5py "
+                                "(or the project's [hdf5] extra)") from None
+    try:
+        with h5py.File(path, "r") as fh:
+            if key not in fh:
+                raise FormatError(path, f"HDF5 file has no dataset {key!r} (has {', '.join(fh.keys()) or 'none'})")
+            return np.asarray(fh[key], dtype=np.float32)
+    except OSError as exc:
+        raise FormatError(path, f"not a readable HDF5 file ({exc})") from None
+
+
+def _pfm_header(path: Path, data: bytes) -> tuple[int, int, int, float, int]:
+    """(channels, width, height, scale, data offset): four tokens over newline-ended lines, any spacing."""
+    tokens: list[bytes] = []
+    offset = 0
+    while len(tokens) < 4:
+        end = data.find(b"\n", offset, offset + 256)
+        if end < 0:
+            raise FormatError(path, "bad PFM header (expected 'PF' or 'Pf', width, height and scale)")
+        tokens += data[offset:end].split()
+        offset = end + 1
+    kind, width, height, scale = tokens[:4]
+    if len(tokens) != 4 or kind not in (b"PF", b"Pf") or not width.isdigit() or not height.isdigit():
+        raise FormatError(path, "bad PFM header (expected 'PF' or 'Pf', width, height and scale)")
+    try:
+        value = float(scale)
+    except ValueError:
+        raise FormatError(path, f"bad PFM scale {scale.decode(errors='replace')!r}") from None
+    if value == 0 or not int(width) or not int(height):
+        raise FormatError(path, "bad PFM header (zero size or zero scale)")
+    return (3 if kind == b"PF" else 1), int(width), int(height), value, offset
+
+
+def read_pfm(path) -> np.ndarray:
+    """float32 H×W ("Pf") or H×W×3 ("PF"), top row first; either byte order (negative scale = little-endian).
+
+    Header tokens may be separated by any whitespace, including trailing spaces (SceneFlow).
+    """
+    path = _existing(path)
+    with open(path, "rb") as fh:
+        data = fh.read()
+    channels, width, height, scale, offset = _pfm_header(path, data)
+    count = width * height * channels
+    if len(data) - offset < count * 4:
+        raise FormatError(path, f"truncated PFM: {width}x{height}x{channels} needs {count * 4} bytes, "
+                                f"has {len(data) - offset}")
+    dtype = np.dtype("<f4" if scale < 0 else ">f4")
+    arr = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
+    shape = (height, width, channels) if channels == 3 else (height, width)
+    return np.flipud(arr.reshape(shape)).astype(np.float32)
+
+
+def write_pfm(path, arr: np.ndarray) -> None:
+    """Write H×W (or H×W×3) float32 as little-endian PFM, rows bottom-to-top as the format stores them."""
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3):
+        raise ValueError(f"write_pfm needs H×W or H×W×3, got {arr.shape}")
+    kind = b"PF" if arr.ndim == 3 else b"Pf"
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        fh.write(kind + b"\n%d %d\n-1.0\n" % (arr.shape[1], arr.shape[0]))
+        fh.write(np.ascontiguousarray(np.flipud(arr)).astype("<f4").tobytes())

@@ -1,0 +1,146 @@
+"""The trainer: it learns (overfit), it is deterministic, resumes bit-exactly, stops on NaN, refuses bad runs."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from stereo.errors import ModelError, TrainingError
+from stereo.models import create_model, save_checkpoint
+from stereo.train import StreamBatchSampler, TrainConfig, train
+
+from train_toys import shift_and_gain, synthetic_dataset
+
+SMALL = dict(max_disp=32, stem=8, feat=16, width=16)
+
+
+def tiny_config(**kw) -> TrainConfig:
+    base = dict(model="lightstereo-s", model_args=SMALL, iters=6, batch_size=2, crop=(32, 64), lr=1e-3,
+                workers=0, log_every=1, checkpoint_every=3, seed=7)
+    return TrainConfig(**{**base, **kw})
+
+
+def states_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def final_state(out_dir):
+    return torch.load(out_dir / "final.pt", weights_only=True)
+
+
+def test_defaults_are_the_papers_recipe():
+    c = TrainConfig()
+    assert (c.lr, c.weight_decay, c.eps, c.pct_start, c.clip_value) == (5e-4, 1e-5, 1e-8, 0.05, 0.1)
+    assert (c.batch_size, c.crop, c.max_disp, c.amp) == (16, (352, 640), 192, None)
+
+
+def test_tiny_network_overfits_a_few_samples(tmp_path):
+    data = synthetic_dataset(4, 64, 128, 32)
+    config = tiny_config(model_args={**SMALL, "norm": "group"}, iters=250, crop=(64, 128), lr=2e-3,
+                         log_every=1, checkpoint_every=0)
+    result = train(config, data, tmp_path, transform=shift_and_gain)
+    losses = [json.loads(line)["loss"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert len(losses) == 250 and result.iters == 250
+    first, last = np.mean(losses[:3]), np.mean(losses[-10:])
+    assert first / last >= 10, (first, last)
+    assert result.final_loss == pytest.approx(losses[-1])
+
+
+def test_same_seed_gives_identical_weights_and_another_seed_does_not(tmp_path):
+    data = synthetic_dataset(3, 32, 64, 32)
+    train(tiny_config(iters=3, checkpoint_every=0), data, tmp_path / "a", transform=shift_and_gain)
+    train(tiny_config(iters=3, checkpoint_every=0, workers=2), data, tmp_path / "b", transform=shift_and_gain)
+    train(tiny_config(iters=3, checkpoint_every=0, seed=8), data, tmp_path / "c", transform=shift_and_gain)
+    a, b, c = (final_state(tmp_path / x)["model_state"] for x in "abc")
+    assert states_equal(a, b)            # also independent of the number of loader workers
+    assert not states_equal(a, c)
+
+
+def test_resume_after_interruption_is_bit_identical(tmp_path):
+    data = synthetic_dataset(3, 32, 64, 32)          # 3 samples, batch 2: epochs straddle batches
+    full = train(tiny_config(), data, tmp_path / "full", transform=shift_and_gain)
+
+    def interrupt(done, total, loss):
+        if done == 4:                                  # one iteration past the checkpoint at 3
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_config(), data, tmp_path / "cut", progress=interrupt, transform=shift_and_gain)
+    assert not (tmp_path / "cut" / "final.pt").exists()
+    assert torch.load(tmp_path / "cut" / "last.pt", weights_only=True)["iteration"] == 3
+    resumed = train(tiny_config(workers=1), data, tmp_path / "cut", transform=shift_and_gain)
+
+    a, b = final_state(tmp_path / "full"), final_state(tmp_path / "cut")
+    assert states_equal(a["model_state"], b["model_state"])       # BatchNorm running stats included
+    for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in ("exp_avg", "exp_avg_sq"))
+    assert a["scheduler"]["last_epoch"] == b["scheduler"]["last_epoch"] == 6
+    assert resumed.iters == full.iters == 6 and resumed.final_loss == full.final_loss
+    log = [json.loads(line) for line in (tmp_path / "cut" / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in log] == [1, 2, 3, 4, 5, 6]
+    assert set(log[0]) >= {"iter", "loss", "lr", "it_s", "eta_s", "time"}
+    again = train(tiny_config(), data, tmp_path / "cut", transform=shift_and_gain)   # complete: no more work
+    assert again.iters == 6 and again.checkpoint == tmp_path / "cut" / "final.pt"
+
+
+def test_resuming_with_another_recipe_is_refused(tmp_path):
+    data = synthetic_dataset(2, 32, 64, 32)
+    train(tiny_config(iters=2), data, tmp_path, transform=shift_and_gain)
+    with pytest.raises(TrainingError, match="different run.*lr"):
+        train(tiny_config(iters=2, lr=5e-3), data, tmp_path, transform=shift_and_gain)
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    data = synthetic_dataset(2, 16, 32, 16)
+    config = tiny_config(model="train_toys:NanAfter", model_args={"nan_from": 5, "max_disp": 8},
+                         iters=10, crop=(16, 32), checkpoint_every=2)
+    with pytest.raises(TrainingError, match=r"non-finite loss.*iteration 5 of 10.*last\.pt"):
+        train(config, data, tmp_path, transform=shift_and_gain)
+    assert not (tmp_path / "final.pt").exists()
+    kept = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert kept["iteration"] == 4
+    assert all(torch.isfinite(v).all() for v in kept["model_state"].values() if v.is_floating_point())
+    log = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["iter"] == 5 and log[-1]["loss"] is None
+
+
+def test_classical_and_mismatched_models_are_refused(tmp_path):
+    data = synthetic_dataset(2, 32, 64, 32)
+    with pytest.raises(TrainingError, match="no trainable parameters"):
+        train(tiny_config(model="sgbm", model_args={}), data, tmp_path / "s", transform=shift_and_gain)
+    with pytest.raises(TrainingError, match="amp='fp16' needs a CUDA device"):
+        train(tiny_config(amp="fp16", device="cpu"), data, tmp_path / "a", transform=shift_and_gain)
+    with pytest.raises(TrainingError, match="batch_size"):
+        train(tiny_config(batch_size=0), data, tmp_path / "b", transform=shift_and_gain)
+    other = create_model("lightstereo-s", **{**SMALL, "feat": 24})
+    save_checkpoint(tmp_path / "other.pt", other)
+    with pytest.raises(ModelError, match="init checkpoint .*does not match"):
+        train(tiny_config(init=str(tmp_path / "other.pt")), data, tmp_path / "i", transform=shift_and_gain)
+
+
+def test_init_checkpoint_is_the_starting_point(tmp_path):
+    data = synthetic_dataset(2, 32, 64, 32)
+    torch.manual_seed(123)
+    start = create_model("lightstereo-s", **SMALL)
+    save_checkpoint(tmp_path / "sf.pt", start)
+    config = tiny_config(iters=1, lr=1e-12, init=str(tmp_path / "sf.pt"), checkpoint_every=0)
+    train(config, data, tmp_path / "ft", transform=shift_and_gain)
+    tuned = final_state(tmp_path / "ft")["model_state"]
+    for k, v in start.state_dict().items():
+        if v.is_floating_point() and "running" not in k:
+            assert torch.allclose(tuned[k], v, atol=1e-6), k
+
+
+def test_stream_covers_each_epoch_once_and_splits_over_ranks():
+    data = synthetic_dataset(5, 8, 8, 8)
+    single = StreamBatchSampler(data, seed=3, global_batch=4, start=0, stop=5)
+    keys = [k for batch in single for k in batch]
+    indices = [i for i, _ in keys]
+    assert sorted(indices[:5]) == [0, 1, 2, 3, 4] and sorted(indices[5:10]) == [0, 1, 2, 3, 4]
+    assert indices[:5] == list(data.epoch_order(3, 0))
+    assert len({s for _, s in keys}) == len(keys)                  # a fresh augmentation seed per position
+    ranks = [list(StreamBatchSampler(data, 3, 4, 0, 5, rank=r, world=2)) for r in (0, 1)]
+    assert [a + b for a, b in zip(*ranks)] == list(single)
+    resumed = list(StreamBatchSampler(data, 3, 4, start=2, stop=5))
+    assert resumed == list(single)[2:]
