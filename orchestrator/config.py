@@ -325,8 +325,11 @@ def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
     label = r.string(v.get("label") or name, path + ("label",))
     fmt = r.string(v["format"], path + ("format",))
     synth = v.get("synth")
-    if synth is not None:
-        synth = r.mapping(synth, path + ("synth",), allowed=set(synth) if isinstance(synth, dict) else ())
+    if synth is not None:  # arguments of stereo.pseudo.synthesize; its folders are relative to this file
+        synth = dict(r.mapping(synth, path + ("synth",), allowed=set(synth) if isinstance(synth, dict) else ()))
+        for key in ("images_dir", "depth_dir"):
+            if synth.get(key) is not None:
+                synth[key] = str(r.path(synth[key], path + ("synth", key)))
     if v.get("root") is None:
         if synth is None:
             r.fail(path + ("root",) if "root" in v else path, f"dataset {name!r}: missing value for 'root'")

@@ -16,6 +16,7 @@ help more in the demo's ranking, as in the paper's reasoning.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import zlib
 from dataclasses import dataclass, field
@@ -25,11 +26,12 @@ from typing import Any, Callable, Mapping
 import cv2
 import numpy as np
 
+from orchestrator.config import HEADLINE_METRIC
 from stereo.datasets.synthetic import DisparityDistribution, RenderedScene, SceneParams, render_scene
 from stereo.io import write_pfm, write_png16
 
 DISPARITY_SCALE = 0.25
-CORPUS_VERSION = 1          # bump when the renderer or a writer changes what is on disk
+CORPUS_VERSION = 5          # bump when the renderer or a writer changes what is on disk
 STAMP = ".standin.json"     # written last into a complete stand-in folder
 NOTE = ("procedural stand-in rendered by stereo.datasets.synthetic — NOT the real {real} dataset; disparity "
         "statistics follow the paper's table scaled by {scale} to {w}x{h} images")
@@ -142,12 +144,12 @@ TRAIN = (
 
 BENCHMARKS = (
     StandIn("KITTI2012-like", "K12", "KITTI 2012", "kitti12", (4, 232, 40.1, 38),
-            dict(_OUTDOOR, width=320, noise=2.0, photometric=0.06, gt_density=0.25, gt_top=0.35), 20, 4,
+            dict(_OUTDOOR, width=320, noise=2.0, photometric=0.06, gt_density=0.25, gt_top=0.35), 12, 4,
             _meta("CVPR12", False, True, True, True, False, False, "Med", "Low", "LiDAR", "1242x375", "0.54 m",
                   "720 px", "4-232", 40.1, 38), benchmark="kitti12", options={"subset": True}, min_disp=1.0),
     StandIn("KITTI2015-like", "K15", "KITTI 2015", "kitti15", (4, 230, 35.2, 33),
             dict(_OUTDOOR, width=320, objects=(4, 9), noise=2.5, photometric=0.06, gt_density=0.22, gt_top=0.35),
-            20, 4,
+            12, 4,
             _meta("CVPR15", False, True, True, True, False, False, "Med", "Low", "LiDAR", "1242x375", "0.54 m",
                   "520 px", "4-230", 35.2, 33), benchmark="kitti15", options={"subset": True}, min_disp=1.0),
     StandIn("Middlebury-like", "Midd", "Middlebury (MiddEval3 H)", "middlebury", (15, 323, 72.5, 63),
@@ -170,7 +172,11 @@ BENCHMARKS = (
 
 def _rgb(path: Path, img: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if path.suffix == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    if path.suffix == ".jpg":  # the format's own JPEGs, kept close to lossless (no chroma subsampling)
+        params = [cv2.IMWRITE_JPEG_QUALITY, 97]
+        if hasattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR"):
+            params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
     if not cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]), params):
         raise OSError(f"cannot write {path}")
 
@@ -299,7 +305,7 @@ def _w_tartanair(root, i, s, p):
 
 
 def _w_crestereo(root, i, s, p):
-    folder = root / ("shapenet", "tree", "hole", "reflective")[i % 4]
+    folder = root / ("hole", "reflective", "shapenet", "tree")[min(i // 16, 3)]  # names sort in render order
     stem = f"{i:08d}"
     _rgb(folder / f"{stem}_left.jpg", s.left)
     _rgb(folder / f"{stem}_right.jpg", s.right)
@@ -356,6 +362,15 @@ def _w_instereo2k(root, i, s, p):
     write_png16(folder / "left_disp.png", _fixed(s.disparity, s.valid, 100.0))
 
 
+def _w_dynamicreplica(root, i, s, p):
+    """The pre-converted variant the family reads: <seq>_left/images, <seq>_left/disparities (uint16 / 100)."""
+    seq, stem = f"seq{i // 16:03d}", f"{i % 16:06d}"
+    base = root / "train"
+    _rgb(base / f"{seq}_left" / "images" / f"{seq}_left-{stem}.png", s.left)
+    _rgb(base / f"{seq}_right" / "images" / f"{seq}_right-{stem}.png", s.right)
+    write_png16(base / f"{seq}_left" / "disparities" / f"{seq}_left-{stem}.png", _fixed(s.disparity, s.valid, 100.0))
+
+
 def _w_unrealstereo4k(root, i, s, p):
     scene = root / f"{i // 16:05d}"
     _rgb(scene / "Image0" / f"{i:05d}.png", s.left)
@@ -380,7 +395,7 @@ WRITERS: dict[str, Writer] = {
     "middlebury": _w_middlebury, "eth3d": _w_eth3d, "fsd": _w_fsd, "stereocarla": _w_stereocarla,
     "tartanair": _w_tartanair, "crestereo": _w_crestereo, "spring": _w_spring, "sintel": _w_sintel,
     "fallingthings": _w_fallingthings, "vkitti2": _w_vkitti2, "instereo2k": _w_instereo2k,
-    "unrealstereo4k": _w_unrealstereo4k, "list": _w_list,
+    "unrealstereo4k": _w_unrealstereo4k, "dynamicreplica": _w_dynamicreplica, "list": _w_list,
 }
 
 
@@ -407,9 +422,17 @@ def _recipe(standin: StandIn, fmt: str, count: int, seed: int) -> dict:
             "scenes": [repr(standin.params(i)) for i in range(min(count, max(1, len(standin.variants))))]}
 
 
-def _render_set(standin: StandIn, folder: Path, fmt: str, count: int, seed: int, progress) -> None:
-    """Render into a fresh `<folder>.partial` and move it into place once complete (a crash leaves no half set)."""
-    partial = folder.with_name(folder.name + ".partial")
+def _read_stamp(folder: Path) -> dict | None:
+    try:
+        return json.loads((folder / STAMP).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _render_set(standin: StandIn, folder: Path, fmt: str, count: int, seed: int, recipe: dict, progress) -> None:
+    """Render into a private `<folder>.partial-<pid>`, stamp it, then move it into place: a crash leaves no half
+    set, and two demos rendering at once both end with one complete folder."""
+    partial = folder.with_name(f"{folder.name}.partial-{os.getpid()}")
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     writer = WRITERS[fmt]
@@ -419,8 +442,16 @@ def _render_set(standin: StandIn, folder: Path, fmt: str, count: int, seed: int,
         writer(partial, i, render_scene(params, _seed(seed, standin.name, i)), params)
     (partial / "README.txt").write_text(NOTE.format(real=standin.real, scale=DISPARITY_SCALE,
                                                     w=standin.params(0).width, h=standin.params(0).height) + "\n")
-    shutil.rmtree(folder, ignore_errors=True)
-    partial.rename(folder)
+    (partial / STAMP).write_text(json.dumps(recipe, indent=1))
+    if _read_stamp(folder) != recipe:
+        shutil.rmtree(folder, ignore_errors=True)
+        try:
+            partial.rename(folder)
+            return
+        except OSError:
+            if _read_stamp(folder) != recipe:  # not another demo's identical result: a real failure
+                raise
+    shutil.rmtree(partial, ignore_errors=True)
 
 
 def _spec(standin: StandIn, folder: Path, fmt: str, count: int) -> dict:
@@ -432,12 +463,14 @@ def _spec(standin: StandIn, folder: Path, fmt: str, count: int) -> dict:
     note = NOTE.format(real=standin.real, scale=DISPARITY_SCALE, w=params.width, h=params.height)
     metadata = {**standin.metadata, "standin_for": standin.real, "note": note, "samples": count,
                 "resolution": f"{params.width}x{params.height}", "range": f"{dist.min:g}-{dist.max:g}",
-                "average": round(dist.mean, 2), "median": round(dist.median, 2),
+                "average": round(dist.mean, 3), "median": round(dist.median, 3),
                 "disparity_scale": DISPARITY_SCALE, "native_format": standin.format}
-    spec = {"name": standin.name, "label": standin.label, "format": fmt, "root": str(folder), "options": options,
+    spec = {"name": standin.name, "label": standin.label, "format": fmt, "root": str(folder.resolve()),
+            "options": options,
             "metadata": metadata}
     if standin.benchmark:
         spec["benchmark"] = standin.benchmark
+        spec["metric"] = HEADLINE_METRIC[standin.benchmark]
     return spec
 
 
@@ -458,14 +491,8 @@ def build_demo_corpus(root: Path, quick: bool, progress=None, seed: int = 0) -> 
             count = standin.quick_count if quick else standin.count
             folder = root / ("quick" if quick else "full") / standin.name
             recipe = _recipe(standin, fmt, count, seed)
-            stamp = folder / STAMP
-            try:
-                current = json.loads(stamp.read_text()) if stamp.is_file() else None
-            except ValueError:
-                current = None
-            if current != recipe:
-                _render_set(standin, folder, fmt, count, seed, progress)
-                stamp.write_text(json.dumps(recipe, indent=1))
+            if _read_stamp(folder) != recipe:
+                _render_set(standin, folder, fmt, count, seed, recipe, progress)
             spec = _spec(standin, folder, fmt, count)
             if role == "pretrain":
                 out["pretrain"] = spec

@@ -110,8 +110,9 @@ def train_node(spec: dict, run_dir: Path) -> dict:
     schedule = dict(spec["schedule"])
     if model.get("train_command"):
         from orchestrator.external import run_external_training
-        out = run_external_training(model, dataset, init, int(schedule["iters"]), run_dir)
-        return dict(out) if isinstance(out, dict) else {"checkpoint": str(out)}
+        checkpoint = run_external_training(model, dataset, Path(init) if init else None, int(schedule["iters"]),
+                                           run_dir, seed=int(spec.get("seed", 0)))
+        return {"checkpoint": str(checkpoint), "iters": int(schedule["iters"]), "external": True}
     import dataclasses
     from stereo.train import TrainConfig, train
     allowed = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -137,7 +138,8 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
     if model_spec.get("predict_command"):
         from orchestrator.external import run_external_predictions
         pred_dir = run_dir / "external_predictions"
-        run_external_predictions(model_spec, dataset, trained.get("checkpoint"), pred_dir)
+        checkpoint = trained.get("checkpoint")
+        run_external_predictions(model_spec, Path(checkpoint) if checkpoint else None, dataset, pred_dir)
         predictor = PredictionFolder(pred_dir)
     else:
         _torch_threads()

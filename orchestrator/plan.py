@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
+from stereo.errors import StereoError
+
 from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig
 
 KINDS = ("synth", "pretrain", "finetune", "mix", "evaluate")
@@ -197,7 +199,7 @@ class Planner:
         """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists."""
         cfg = self.config
         out = []
-        short = model.label if model.role != "mix" else f"MIX{model.k}"
+        short = model.name.split(":", 1)[-1] if model.role != "mix" else f"MIX{model.k}"
         for b in cfg.benchmarks:
             inputs = {"kind": "evaluate", "model": model.key, "benchmark": b.benchmark, "dataset": self.identity(b),
                       "protocol": cfg.protocol, "revision": cfg.revision}
@@ -262,3 +264,35 @@ def critical_path(plan: Plan, cost=None) -> dict[str, float]:
         visit(key)
     return out
 
+
+
+def check_runnable(config: ExperimentConfig) -> None:
+    """Checks that need the `stereo` library (model name, training options, protocol), done before anything
+    starts so that a typo fails in a second with the key at fault, not after an hour of training."""
+    src = str(config.path or "configuration")
+    model = config.model
+    if not model.external:
+        from stereo.models import list_models
+        if model.target is None and model.name not in list_models():
+            raise ConfigError(f"unknown model {model.name!r}; known: {', '.join(sorted(list_models()))} "
+                              f"(or give target: package.module:callable)", source=src, key="model.name")
+    try:
+        import dataclasses
+        from stereo.train import TrainConfig
+        allowed = {f.name for f in dataclasses.fields(TrainConfig)}
+    except ImportError:
+        allowed = None
+    if allowed is not None:
+        for kind, sched in config.schedules.items():
+            unknown = sorted(set(sched.args) - allowed)
+            if unknown:
+                raise ConfigError(f"unknown training option(s) {', '.join(unknown)}; known: "
+                                  f"{', '.join(sorted(allowed))}", source=src, key=f"schedule.{kind}.args")
+    try:
+        from stereo.protocols import get_protocol
+    except ImportError:
+        return
+    try:
+        get_protocol(config.protocol)
+    except StereoError as exc:
+        raise ConfigError(str(exc), source=src, key="protocol") from None

@@ -186,10 +186,13 @@ def evaluation_record(node: PlanNode | dict, outputs: dict) -> dict:
 class Scheduler:
     """Runs a plan to completion against a store with an executor. One instance per orchestrator process."""
 
-    def __init__(self, store: Store, executor: Executor, runs_dir: Path, *, owner: str | None = None,
+    def __init__(self, store: Store, executor: Executor | Callable[[], Executor], runs_dir: Path, *,
+                 owner: str | None = None,
                  lease_seconds: float = 60.0, heartbeat_seconds: float | None = None, retry_failed: bool = False,
                  poll_seconds: float = 0.1, display: bool = True, clock: Callable[[], float] = time.time):
-        self.store, self.executor = store, executor
+        self.store = store
+        self._executor = executor if isinstance(executor, Executor) else None
+        self._make_executor = None if isinstance(executor, Executor) else executor
         self.runs_dir = Path(runs_dir)
         self.owner = owner or new_owner()
         self.lease = lease_seconds
@@ -200,6 +203,17 @@ class Scheduler:
         self.clock = clock
         self.running: dict[str, Job] = {}
         self._attempted: set[str] = set()
+
+    @property
+    def executor(self) -> Executor:
+        """The executor, created on first need (a run with nothing to do starts no worker)."""
+        if self._executor is None:
+            self._executor = self._make_executor()
+        return self._executor
+
+    def close(self) -> None:
+        if self._executor is not None and self._make_executor is not None:
+            self._executor.close()
 
     # -------------------------------------------------------------------------------------------- helpers
     def _task(self, node: PlanNode) -> Task:
@@ -217,6 +231,9 @@ class Scheduler:
         if res.get("status") == "ok":
             outputs = res.get("outputs") or {}
             evaluation = evaluation_record(node, outputs) if node.kind == "evaluate" else None
+            if evaluation is not None:  # per-image rows live in their own table
+                res = dict(res, outputs=dict(outputs, evaluation={k: v for k, v in outputs["evaluation"].items()
+                                                                  if k != "images"}))
             if self.store.finish(node.key, self.owner, DONE, result=res, evaluation=evaluation, seconds=seconds):
                 extra = ""
                 if evaluation is not None and evaluation["value"] is not None:
@@ -364,3 +381,51 @@ def _main_thread() -> bool:
 
 def _terminate(signum, frame):
     raise KeyboardInterrupt
+
+
+# ------------------------------------------------------------------------------------------------ entry points
+
+def open_store(config, create: bool = True) -> Store:
+    """The store the configuration (or --store / --results) names."""
+    return Store(config.store, create=create)
+
+
+def register_experiment(store: Store, config) -> int:
+    """Record (or refresh) the experiment row: name, protocol, benchmark order and the configuration as data."""
+    raw = json.loads(json.dumps(config.raw, default=str)) if config.raw else {}
+    return store.upsert_experiment(config.name, config.protocol, [b.benchmark for b in config.benchmarks], raw)
+
+
+def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_failed: bool = False,
+            rerun: Iterable[str] = (), display: bool = True, executor: Executor | None = None) -> RunReport:
+    """Store the plan's nodes, apply `--rerun`, and run what is not done yet."""
+    from orchestrator.executors import create_executor
+    from orchestrator.plan import check_runnable
+    states = store.states(list(plan.nodes))
+    if rerun or any(states.get(k) != DONE for k in plan.nodes):
+        check_runnable(config)  # the model, training options and protocol, before anything is stored or started
+    store.add_nodes([n.as_row() for n in plan], experiment_id)
+    if rerun:
+        reset = reset_nodes(store, plan, rerun, config.runs_dir)
+        if display:
+            print(f"rerun: {len(reset)} node(s) reset", file=sys.stderr)
+    scheduler = Scheduler(store, executor or (lambda: create_executor(config)), config.runs_dir,
+                          lease_seconds=config.executor.lease_seconds, heartbeat_seconds=config.executor.heartbeat,
+                          retry_failed=retry_failed, display=display)
+    try:
+        return scheduler.run(plan)
+    finally:
+        scheduler.close()
+
+
+def summarize(report: RunReport, plan: Plan, stream=None) -> None:
+    """The closing lines of a run: what failed (with the first line of its error) and what it blocked."""
+    stream = stream or sys.stderr
+    ran = len(report.ran)
+    print(f"{len(report.done)}/{len(plan)} nodes done ({ran} run now), {len(report.failed)} failed, "
+          f"{len(report.blocked)} waiting on a failure", file=stream)
+    for key, error in report.failed.items():
+        first = (error or "").strip().splitlines()[0] if error else ""
+        print(f"  failed: {plan.nodes[key].name} [{key}]: {first}", file=stream)
+    if report.failed:
+        print("  see `orchestrate logs NODE`; retry with --retry-failed", file=stream)

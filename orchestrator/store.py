@@ -203,10 +203,7 @@ class Store:
         if not tables:
             if not create:
                 raise StoreError(f"store {self.url} is empty")
-            Base.metadata.create_all(self.engine)
-            with self.session() as s:
-                if s.get(Meta, "schema_version") is None:
-                    s.add(Meta(key="schema_version", value=str(SCHEMA_VERSION)))
+            self._create_schema()
             return
         if "meta" not in tables:
             raise StoreError(f"{self.url} is not a store of this program (no meta table); refusing to touch it")
@@ -220,6 +217,17 @@ class Store:
             raise StoreError(f"store {self.url} has schema version {version}, newer than this program's "
                              f"{SCHEMA_VERSION}: upgrade the program (the store was left untouched)")
         self._migrate(version)
+
+    def _create_schema(self) -> None:
+        """Tables and schema version in one transaction. Orchestrators starting together on an empty PostgreSQL
+        database queue on an advisory lock; the later ones find the tables made (create_all checks first)."""
+        from sqlalchemy import text
+        with self.engine.begin() as conn:
+            if conn.dialect.name == "postgresql":
+                conn.execute(text("SELECT pg_advisory_xact_lock(1397900366)"))
+            Base.metadata.create_all(conn)
+            if conn.execute(select(Meta.key).where(Meta.key == "schema_version")).first() is None:
+                conn.execute(Meta.__table__.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
 
     def _migrate(self, version: int) -> None:
         """Bring an older store up to SCHEMA_VERSION, step by step, each step in one transaction."""
@@ -246,6 +254,10 @@ class Store:
     # -------------------------------------------------------------------------------------------- experiments
     def upsert_experiment(self, name: str, protocol: str, benchmarks: Sequence[str], config: dict) -> int:
         with self.session() as s:
+            self._insert_ignore(s, Experiment.__table__, [{"name": name, "protocol": protocol,
+                                                           "benchmarks": list(benchmarks), "config": config,
+                                                           "updated_at": time.time()}])
+        with self.session() as s:
             exp = s.scalar(select(Experiment).where(Experiment.name == name))
             if exp is None:
                 exp = Experiment(name=name, protocol=protocol, benchmarks=list(benchmarks), config=config,
@@ -268,30 +280,55 @@ class Store:
             return list(s.scalars(select(Experiment).order_by(Experiment.id)))
 
     # -------------------------------------------------------------------------------------------- nodes
+    def _insert_ignore(self, s: Session, table, rows: list[dict]) -> None:
+        """INSERT ... ON CONFLICT DO NOTHING (SQLite and PostgreSQL): concurrent planners add the same keys."""
+        if not rows:
+            return
+        name = self.engine.dialect.name
+        if name == "sqlite":
+            from sqlalchemy.dialects.sqlite import insert
+        elif name == "postgresql":
+            from sqlalchemy.dialects.postgresql import insert
+        else:
+            insert = None
+        if insert is not None:
+            s.execute(insert(table).on_conflict_do_nothing(), rows)
+            return
+        from sqlalchemy import insert as plain_insert
+        from sqlalchemy.exc import IntegrityError
+        for row in rows:  # other databases: one savepoint per row
+            try:
+                with s.begin_nested():
+                    s.execute(plain_insert(table), [row])
+            except IntegrityError:
+                pass
+
     def add_nodes(self, nodes: Iterable[dict], experiment_id: int | None = None) -> None:
         """Insert nodes that are new (existing keys keep their state and results) and link them to the experiment.
 
-        Each dict: key, kind, name, spec, deps; optionally role, label, datasets, k, ranking_id (the link)."""
+        Each dict: key, kind, name, spec, deps; optionally role, label, datasets, k, ranking_id (the link).
+        Safe when several orchestrators add the same plan at once."""
         nodes = list(nodes)
         now = time.time()
         with self.session() as s:
-            existing = set(s.scalars(select(Node.key).where(Node.key.in_([n["key"] for n in nodes])))) if nodes else set()
-            for n in nodes:
-                if n["key"] not in existing:
-                    s.add(Node(key=n["key"], kind=n["kind"], name=n["name"], spec=n["spec"], deps=list(n["deps"]),
-                               state=PENDING, attempts=0, created_at=now))
-                    existing.add(n["key"])
-            s.flush()
-            if experiment_id is not None:
-                for n in nodes:
-                    link = s.get(ExperimentNode, (experiment_id, n["key"]))
-                    values = dict(role=n.get("role", n["kind"]), label=n.get("label", n["name"]),
-                                  datasets=list(n.get("datasets", [])), k=n.get("k"), ranking_id=n.get("ranking_id"))
-                    if link is None:
-                        s.add(ExperimentNode(experiment_id=experiment_id, node_key=n["key"], **values))
-                    else:
-                        for attr, val in values.items():
-                            setattr(link, attr, val)
+            self._insert_ignore(s, Node.__table__, [
+                {"key": n["key"], "kind": n["kind"], "name": n["name"], "spec": n["spec"], "deps": list(n["deps"]),
+                 "state": PENDING, "attempts": 0, "created_at": now} for n in nodes])
+            if experiment_id is None:
+                return
+            links = [{"experiment_id": experiment_id, "node_key": n["key"], "role": n.get("role", n["kind"]),
+                      "label": n.get("label", n["name"]), "datasets": list(n.get("datasets", [])), "k": n.get("k"),
+                      "ranking_id": n.get("ranking_id")} for n in nodes]
+            self._insert_ignore(s, ExperimentNode.__table__, links)
+            for link in links:
+                s.execute(update(ExperimentNode).where(
+                    ExperimentNode.experiment_id == experiment_id, ExperimentNode.node_key == link["node_key"])
+                    .values(role=link["role"], label=link["label"], datasets=link["datasets"], k=link["k"],
+                            ranking_id=link["ranking_id"]).execution_options(synchronize_session=False))
+                # the row this node stands for (e.g. MIX 3) now means this node, not an older one
+                s.execute(delete(ExperimentNode).where(
+                    ExperimentNode.experiment_id == experiment_id, ExperimentNode.role == link["role"],
+                    ExperimentNode.label == link["label"], ExperimentNode.node_key != link["node_key"]))
 
     def node(self, key: str) -> Node | None:
         with self.session() as s:
@@ -326,12 +363,15 @@ class Store:
             return list(s.scalars(select(ExperimentNode).where(ExperimentNode.experiment_id == experiment_id)))
 
     def claim(self, key: str, owner: str, lease_seconds: float, *, host: str | None = None,
-              retry_failed: bool = False, code: tuple[str | None, bool | None] = (None, None)) -> bool:
-        """Atomically take a node for `owner`: pending/interrupted (failed with retry_failed), or running under an
-        expired lease. True when this call got it."""
+              retry_failed: bool = False, code: tuple[str | None, bool | None] = (None, None),
+              dead_owner: str | None = None) -> bool:
+        """Atomically take a node for `owner`: pending/interrupted (failed with retry_failed), running under an
+        expired lease, or running under `dead_owner` (an orchestrator known to be gone). True when this call got it."""
         now = time.time()
         claimable = [Node.state.in_([PENDING, INTERRUPTED] + ([FAILED] if retry_failed else [])),
                      (Node.state == RUNNING) & (Node.lease_expires < now)]
+        if dead_owner:
+            claimable.append((Node.state == RUNNING) & (Node.lease_owner == dead_owner))
         with self.session() as s:
             res = s.execute(update(Node).where(Node.key == key, or_(*claimable)).values(
                 state=RUNNING, lease_owner=owner, lease_expires=now + lease_seconds, heartbeat_at=now,
@@ -490,6 +530,25 @@ class Store:
     def imported(self) -> list[ImportedResult]:
         with self.session() as s:
             return list(s.scalars(select(ImportedResult).order_by(ImportedResult.id)))
+
+    def model_links(self, experiment_id: int, roles: Sequence[str]) -> list[tuple]:
+        """(node key, role, label, datasets, k, state) of the experiment's model rows, in one query."""
+        with self.session() as s:
+            return list(s.execute(
+                select(ExperimentNode.node_key, ExperimentNode.role, ExperimentNode.label, ExperimentNode.datasets,
+                       ExperimentNode.k, Node.state)
+                .join(Node, Node.key == ExperimentNode.node_key)
+                .where(ExperimentNode.experiment_id == experiment_id, ExperimentNode.role.in_(list(roles)))).all())
+
+    def evaluation_values(self, experiment_id: int) -> list[tuple]:
+        """(model key, benchmark, headline value) of every done evaluation of the experiment, in one query."""
+        with self.session() as s:
+            return list(s.execute(
+                select(Evaluation.model_key, Evaluation.benchmark, Evaluation.value)
+                .join(Node, Node.key == Evaluation.node_key)
+                .join(ExperimentNode, (ExperimentNode.node_key == Evaluation.node_key)
+                      & (ExperimentNode.experiment_id == experiment_id))
+                .where(Node.state == DONE)).all())
 
     def counts(self) -> dict[str, int]:
         with self.session() as s:

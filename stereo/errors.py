@@ -15,6 +15,7 @@ class FormatError(StereoError):
 
     def __init__(self, path, message: str):
         self.path = str(path)
+        self.detail = message
         super().__init__(f"{path}: {message}")
 
 

@@ -20,6 +20,7 @@ from typing import Callable, Iterable, Iterator
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from stereo.errors import EvaluationError, FormatError
 from stereo.io import read_pfm, read_png16, write_pfm
@@ -97,17 +98,22 @@ class PredictionFolder:
         return disp
 
 
+_OUT_OF_MEMORY = (MemoryError, getattr(torch, "OutOfMemoryError", torch.cuda.OutOfMemoryError))
+
+
 def _is_out_of_memory(exc: BaseException) -> bool:
-    if isinstance(exc, (MemoryError, torch.OutOfMemoryError)):
+    """CUDA and CPU allocation failures (the CPU allocator raises a plain RuntimeError)."""
+    if isinstance(exc, _OUT_OF_MEMORY):
         return True
     text = str(exc).lower()
     return isinstance(exc, RuntimeError) and any(s in text for s in (
         "out of memory", "not enough memory", "can't allocate memory", "cannot allocate memory"))
 
 
-def _model_device(model: torch.nn.Module) -> torch.device:
-    for tensor in list(model.parameters()) + list(model.buffers()):
-        return tensor.device
+def _model_device(model) -> torch.device:
+    if isinstance(model, torch.nn.Module):
+        for tensor in list(model.parameters()) + list(model.buffers()):
+            return tensor.device
     return torch.device("cpu")
 
 
@@ -116,6 +122,19 @@ def pad_image(image: np.ndarray, amounts: tuple[int, int, int, int]) -> np.ndarr
     if not any(amounts):
         return image
     return cv2.copyMakeBorder(image, *amounts, cv2.BORDER_REPLICATE)
+
+
+def model_input(image: np.ndarray, amounts: tuple[int, int, int, int], device: torch.device,
+                on_device: bool | None = None) -> torch.Tensor:
+    """Padded, normalised 1×3×H×W input. On a GPU (`on_device`, the default there) the uint8 image is copied
+    first (a quarter of the bytes), then normalised and padded on the GPU, costing the CPU nothing; on the CPU
+    it is padded as uint8 (the fewest bytes to copy), then normalised. Normalisation is per pixel, so both
+    orders give the same tensor."""
+    if not (device.type != "cpu" if on_device is None else on_device):
+        return normalize(np.ascontiguousarray(pad_image(image, amounts))).to(device)
+    x = normalize(torch.from_numpy(np.ascontiguousarray(image)).to(device, non_blocking=True))
+    top, bottom, left, right = amounts
+    return F.pad(x, (left, right, top, bottom), mode="replicate") if any(amounts) else x
 
 
 def predict(model: torch.nn.Module, left: np.ndarray, right: np.ndarray, padding: Padding,
@@ -129,8 +148,7 @@ def predict(model: torch.nn.Module, left: np.ndarray, right: np.ndarray, padding
                 if precision != "fp32" else contextlib.nullcontext())
     ph, pw = h + amounts[0] + amounts[1], w + amounts[2] + amounts[3]
     try:
-        x = normalize(pad_image(left, amounts)).to(device, non_blocking=True)
-        y = normalize(pad_image(right, amounts)).to(device, non_blocking=True)
+        x, y = (model_input(image, amounts, device) for image in (left, right))
         with torch.inference_mode(), autocast:
             out = model(x, y)
         if not isinstance(out, torch.Tensor) or out.ndim != 4 or tuple(out.shape[:2]) != (1, 1) \
@@ -208,18 +226,23 @@ def evaluate(predictor, dataset, benchmark: str, protocol=DEFAULT_PROTOCOL, save
         raise EvaluationError(f"colour images and predictions would share {save_dir}: the colour <name>.png files "
                               f"would read back as 16-bit predictions; give save_colour another folder")
 
+    if getattr(dataset, "transform", None) is not None and hasattr(dataset, "with_transform"):
+        dataset = dataset.with_transform(None)  # benchmarks are scored on the decoded samples, never augmented
     model = None if isinstance(predictor, PredictionFolder) else predictor
     was_training = bool(getattr(model, "training", False))
     if model is not None:
         if not callable(model):
             raise EvaluationError(f"predictor {type(model).__name__} is neither a model nor a PredictionFolder")
-        if device is not None:
-            model.to(device)
-        if hasattr(model, "eval"):
+        if isinstance(model, torch.nn.Module):
+            if device is not None:
+                model.to(device)
             model.eval()
-        device = torch.device(device) if device is not None else _model_device(model)
+            device = torch.device(device) if device is not None else _model_device(model)
+        else:
+            device = torch.device(device or "cpu")
 
-    samples: Iterable = _samples(dataset)
+    # a model's inference overlaps the next sample's decoding; scoring files alone is too quick to gain from it
+    samples: Iterable = _samples(dataset) if model is not None else (dataset[i] for i in range(len(dataset)))
     if progress is not None:
         samples = progress(samples, total=len(dataset), desc=f"evaluate {benchmark} ({proto.name})")
     results: list[ImageResult] = []

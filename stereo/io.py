@@ -18,7 +18,6 @@ __all__ = ["read_image", "read_gray", "read_png16", "write_png16", "read_pfm", "
            "read_sintel_disparity", "read_fsd_disparity", "read_npy", "read_dsp5", "read_float16_png",
            "read_raw"]
 
-_COLOR_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.11 decodes straight to RGB
 _JPEG_SUFFIXES = {".jpg", ".jpeg"}
 
 
@@ -44,22 +43,31 @@ def _imread(path, flags: int) -> np.ndarray:
     path = _existing(path)
     if path.suffix.lower() in _JPEG_SUFFIXES:
         _check_jpeg_complete(path)
-    img = cv2.imread(str(path), flags)
+    try:
+        img = cv2.imread(str(path), flags)
+    except cv2.error as exc:  # e.g. an image header claiming an absurd size
+        raise FormatError(path, f"cannot be decoded as an image ({exc.msg if hasattr(exc, 'msg') else exc})") from None
     if img is None:
         raise FormatError(path, "cannot be decoded as an image (truncated, corrupt or not an image)")
     return img
 
 
 def read_image(path) -> np.ndarray:
-    """H×W×3 uint8 RGB from any 8/16-bit PNG or JPEG (grey, RGBA and palette images converted)."""
-    if _COLOR_RGB is not None:
-        img = _imread(path, _COLOR_RGB)
-    else:
-        img = _imread(path, cv2.IMREAD_COLOR)
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    if img.dtype != np.uint8:  # IMREAD_COLOR keeps 8 bits; guard against exotic builds
-        img = (img >> 8).astype(np.uint8) if img.dtype == np.uint16 else img.astype(np.uint8)
-    return img
+    """H×W×3 uint8 RGB from any 8/16-bit PNG or JPEG (grey, RGBA and palette images converted).
+
+    Decodes unchanged and converts afterwards: measured faster than letting OpenCV convert while decoding.
+    """
+    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise FormatError(path, f"unsupported image sample type {img.dtype}")
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    code = {1: cv2.COLOR_GRAY2RGB, 3: cv2.COLOR_BGR2RGB, 4: cv2.COLOR_BGRA2RGB}.get(img.shape[2])
+    if code is None:
+        raise FormatError(path, f"unsupported image with {img.shape[2]} channels")
+    return cv2.cvtColor(img, code)
 
 
 def read_gray(path) -> np.ndarray:

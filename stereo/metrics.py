@@ -49,10 +49,11 @@ class ErrorCounts:
 
 @numba.njit(nogil=True, cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
 def _count_errors(pred, gt, mask, lo, hi, w):
-    """One pass over the first `w` columns; rows without any masked pixel are skipped (KITTI's top third has
-    no GT).
+    """One pass over the first `w` columns (mask as uint8); rows without any masked pixel are skipped
+    (KITTI's top third has no GT).
 
-    Branch-free inner loop with per-row 32-bit counters so that LLVM vectorises it; NaN errors become +inf.
+    Branch-free inner loop with per-row float32 counters (exact: a row has far fewer than 2**24 pixels) so that
+    LLVM vectorises it 8 lanes wide (numba would widen integer counters to 64 bits); NaN errors become +inf.
     """
     h = gt.shape[0]
     n = 0
@@ -62,37 +63,37 @@ def _count_errors(pred, gt, mask, lo, hi, w):
     b2 = 0
     b3 = 0
     inf = np.float32(np.inf)
-    one, zero = np.int32(1), np.int32(0)
+    one, zero = np.float32(1.0), np.float32(0.0)
     for i in range(h):
         pr, gr, mr = pred[i], gt[i], mask[i]
-        any_masked = False
+        any_masked = np.uint8(0)
         for j in range(w):
             any_masked |= mr[j]
-        if not any_masked:
+        if any_masked == 0:
             continue
         rn = zero
         r1 = zero
         r2 = zero
         r3 = zero
         rd = zero
-        row_sum = np.float32(0.0)
+        row_sum = zero
         for j in range(w):
             g = gr[j]
             e = abs(pr[j] - g)
             e = e if e == e else inf
-            scored = mr[j] and g > lo and g < hi
+            scored = mr[j] != 0 and g > lo and g < hi
             rn += one if scored else zero
-            row_sum += e if scored else np.float32(0.0)
+            row_sum += e if scored else zero
             r1 += one if (scored and e > 1) else zero
             r2 += one if (scored and e > 2) else zero
             r3 += one if (scored and e > 3) else zero
             rd += one if (scored and e > 3 and e / g > np.float32(0.05)) else zero
-        n += rn
+        n += int(rn)
         total += row_sum
-        d1 += rd
-        b1 += r1
-        b2 += r2
-        b3 += r3
+        d1 += int(rd)
+        b1 += int(r1)
+        b2 += int(r2)
+        b3 += int(r3)
     return n, total, d1, b1, b2, b3
 
 
@@ -126,7 +127,8 @@ def error_counts(pred, gt, mask, min_disp: float | None = 0.0, max_disp: float |
         raise ValueError(f"prediction {p.shape}, ground truth {g.shape} and mask {m.shape} must be one H×W size")
     lo = np.float32(-np.inf if min_disp is None else min_disp)
     hi = np.float32(np.inf if max_disp is None else max_disp)
-    n, total, d1, b1, b2, b3 = _count_errors(_full_rows(p), _full_rows(g), _full_rows(m), lo, hi, g.shape[1])
+    n, total, d1, b1, b2, b3 = _count_errors(_full_rows(p), _full_rows(g), _full_rows(m.view(np.uint8)), lo, hi,
+                                             g.shape[1])
     return ErrorCounts(int(n), float(total), int(d1), int(b1), int(b2), int(b3))
 
 

@@ -206,6 +206,28 @@ def _loss(model, output, batch, max_disp):
                          weights=getattr(model, "loss_weights", None))
 
 
+def compute_loss(runner, bare, batch: dict, device, max_disp: float, autocast, channels_last: bool) -> torch.Tensor:
+    """Forward one collated batch (under `autocast`) and return the model's own loss or the default one."""
+    left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
+    target = {k: batch[k].to(device, non_blocking=True) for k in ("disp", "valid")}
+    if channels_last:
+        left = left.contiguous(memory_format=torch.channels_last)
+        right = right.contiguous(memory_format=torch.channels_last)
+    with autocast:
+        output = runner(left, right)
+    return _loss(bare, output, target, max_disp)
+
+
+def optimizer_step(loss: torch.Tensor, model, optimizer, scaler, clip_value: float) -> None:
+    """Backward (scaled for fp16), clip gradients by value, step; the scheduler is stepped by the caller."""
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.unscale_(optimizer)
+    torch.nn.utils.clip_grad_value_(model.parameters(), clip_value)
+    scaler.step(optimizer)
+    scaler.update()
+
+
 def _find_resume(out_dir: Path) -> Path | None:
     for name in (FINAL, LAST):
         if (out_dir / name).is_file():
@@ -363,13 +385,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
     done, tick = start, time.perf_counter()
     try:
         for iteration, batch in zip(range(start, config.iters), loader):
-            left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
-            target = {k: batch[k].to(device, non_blocking=True) for k in ("disp", "valid")}
-            if channels_last:
-                left, right = left.contiguous(memory_format=torch.channels_last), right.contiguous(memory_format=torch.channels_last)
-            with autocast:
-                output = runner(left, right)
-            loss = _loss(bare, output, target, config.max_disp)
+            loss = compute_loss(runner, bare, batch, device, config.max_disp, autocast, channels_last)
             summed = distributed.all_reduce_sum(loss.detach().float().clone(), info)
             mean_loss = float(summed) / info.world_size
             if not math.isfinite(mean_loss):
@@ -377,12 +393,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
                 log.write({"iter": iteration + 1, "loss": None, "error": "non-finite loss", "time": time.time()})
                 raise TrainingError(f"non-finite loss ({mean_loss}) at iteration {iteration + 1} of {config.iters}; "
                                     f"training stopped, last good checkpoint: {kept or 'none'}")
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
-            torch.nn.utils.clip_grad_value_(model.parameters(), config.clip_value)
-            scaler.step(optimizer)
-            scaler.update()
+            optimizer_step(loss, model, optimizer, scaler, config.clip_value)
             lr = scheduler.get_last_lr()[0]
             scheduler.step()
             done, last_loss = iteration + 1, mean_loss

@@ -6,7 +6,7 @@ trainer and the evaluator: models always receive ImageNet-normalised B×3×H×W 
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -57,7 +57,7 @@ def collate(samples: Sequence[dict]) -> dict:
 
 IMAGE_KEYS = ("left", "right")
 # ITU-R 601 luma, the grey that torchvision's contrast and saturation blend towards.
-GRAY_WEIGHTS = np.array([0.2989, 0.587, 0.114], dtype=np.float32)
+GREY_WEIGHTS = np.array([0.2989, 0.587, 0.114])
 
 
 class Compose:
@@ -82,7 +82,8 @@ class RandomCrop:
     offset inside the H×W canvas: images are edge-replicated (as the evaluation protocol pads them), `disp` is
     padded with 0 and `valid`/`nocc` with False, so padded pixels never supervise. Left and right share the
     offset, hence disparities stay correct. Per-pixel arrays are those whose first two dimensions equal the
-    image size; everything else passes through.
+    image size; everything else passes through. A pure crop returns views of the input (no copy: the loader
+    decodes a fresh sample per item, and the later steps write new arrays).
     """
 
     def __init__(self, size: tuple[int, int] = (352, 640)):
@@ -114,13 +115,12 @@ def _offset(rng: np.random.Generator, size: int, crop: int) -> int:
 
 
 def _crop_or_pad(arr: np.ndarray, y: int, x: int, ch: int, cw: int, replicate: bool) -> np.ndarray:
-    h, w = arr.shape[:2]
     y0, x0 = max(y, 0), max(x, 0)
     part = arr[y0:y0 + ch, x0:x0 + cw]
     top, left = max(-y, 0), max(-x, 0)
     bottom, right = ch - top - part.shape[0], cw - left - part.shape[1]
     if not (top or left or bottom or right):
-        return np.ascontiguousarray(part)
+        return part  # a view: the photometric steps write new arrays, collate stacks into new memory
     if arr.dtype == np.bool_:
         out = np.zeros((ch, cw) + arr.shape[2:], dtype=np.bool_)
         out[top:top + part.shape[0], left:left + part.shape[1]] = part
@@ -134,7 +134,7 @@ class ColorJitter:
     the PIL images RAFT-Stereo and OpenStereo feed it (each step rounds and saturates to uint8).
 
     Factors are drawn uniformly from the given ranges, the hue shift from [-hue, hue] (fraction of the colour
-    circle; applied in float HSV, so it is exact up to the final rounding). With probability
+    circle; applied in float HSV, exact up to the step's rounding). With probability
     1 - asymmetric_prob both images get the same factors and order, and the contrast reference (mean grey) is
     pooled over both, as jittering the stacked pair does; otherwise each image draws its own.
     """
@@ -178,41 +178,55 @@ class ColorJitter:
 def apply_jitter(images: list[np.ndarray], params: dict) -> list[np.ndarray]:
     """Jitter uint8 RGB images with one parameter set (see `ColorJitter.draw`); returns new images.
 
-    brightness b: x*b; contrast c: c*x + (1-c)*m, m the mean grey pooled over all `images`; saturation s:
-    s*x + (1-s)*grey(x); hue: rotation of the HSV hue. Each linear step is one 3×4 `cv2.transform`.
+    brightness b: x*b; contrast c: c*x + (1-c)*m, m the mean grey pooled over all `images` as they are when
+    the step runs; saturation s: s*x + (1-s)*grey(x); hue: rotation of the HSV hue. Every step rounds to
+    nearest and saturates to 0..255, as on 8-bit images. Brightness, contrast and saturation are each one 3×4
+    affine `cv2.transform` (measured faster than a lookup table). The first step writes new arrays (the
+    inputs, possibly crop views, are left alone), later ones work in place.
     """
-    images = [img.copy() for img in images]  # then every step works in place
-    eye = np.eye(3, dtype=np.float32)
+    images = list(images)
+    fresh = [False] * len(images)
+
+    def each(step):
+        for i, img in enumerate(images):
+            images[i] = step(img, img if fresh[i] else None)
+            fresh[i] = True
+
     for op in params["order"]:
-        if op == 0:
-            _affine(images, eye * params["brightness"], 0.0)
-        elif op == 1:
-            c = params["contrast"]
-            npix = sum(img.shape[0] * img.shape[1] for img in images)
-            grey = sum(float(GRAY_WEIGHTS @ np.array(cv2.mean(img)[:3], np.float32)) * img.shape[0] * img.shape[1]
-                       for img in images) / npix
-            _affine(images, eye * c, (1.0 - c) * grey)
-        elif op == 2:
-            s = params["saturation"]
-            _affine(images, eye * s + (1.0 - s) * np.tile(GRAY_WEIGHTS, (3, 1)), 0.0)
+        if op in (0, 1, 2):
+            matrix = _step_matrix(op, params, images)
+            each(lambda img, dst, m=matrix: cv2.transform(img, m, dst=dst))  # uint8 out: rounds, saturates
         elif params["hue"] != 0.0:
-            for img in images:
-                _rotate_hue(img, params["hue"] * 360.0)
-    return images
+            each(lambda img, dst: rotate_hue(img, params["hue"] * 360.0, dst))
+    return [img if done else img.copy() for img, done in zip(images, fresh)]
 
 
-def _affine(images: list[np.ndarray], matrix: np.ndarray, offset: float) -> None:
-    m = np.concatenate([matrix, np.full((3, 1), offset, np.float32)], axis=1)
-    for img in images:
-        cv2.transform(img, m, dst=img)  # uint8 in, uint8 out: rounds and saturates
+def _step_matrix(op: int, params: dict, images: list[np.ndarray]) -> np.ndarray:
+    """The 3×4 affine map of a brightness (0), contrast (1) or saturation (2) step."""
+    m = np.zeros((3, 4))
+    if op == 0:
+        m[:, :3] = np.eye(3) * params["brightness"]
+    elif op == 1:
+        c = params["contrast"]
+        npix = sum(img.shape[0] * img.shape[1] for img in images)
+        grey = sum(float(GREY_WEIGHTS @ np.array(cv2.mean(img)[:3])) * img.shape[0] * img.shape[1]
+                   for img in images) / npix
+        m[:, :3] = np.eye(3) * c
+        m[:, 3] = (1.0 - c) * grey
+    else:
+        s = params["saturation"]
+        m[:, :3] = np.eye(3) * s + (1.0 - s) * np.tile(GREY_WEIGHTS, (3, 1))
+    return m.astype(np.float32)
 
 
-def _rotate_hue(img: np.ndarray, degrees: float, rows: int = 32) -> None:
-    """Rotate the hue of a uint8 RGB image in place, through float HSV (H in degrees: no quantisation).
+def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, rows: int = 32) -> np.ndarray:
+    """Rotate the hue of a uint8 RGB image through float HSV (H in degrees: no quantisation) into `dst`
+    (a new array if None; may be `img` itself).
 
     Works in bands of `rows` rows so the float intermediates stay in cache (3x faster than whole-image).
     """
     h, w = img.shape[:2]
+    dst = np.empty_like(img, order="C") if dst is None else dst
     shift = (float(degrees), 0.0, 0.0, 0.0)
     rgb = np.empty((min(rows, h), w, 3), np.float32)
     hsv = np.empty_like(rgb)
@@ -223,7 +237,8 @@ def _rotate_hue(img: np.ndarray, degrees: float, rows: int = 32) -> None:
         cv2.cvtColor(f, cv2.COLOR_RGB2HSV, dst=g)
         cv2.add(g, shift, dst=g)  # OpenCV wraps a hue outside [0, 360) on the way back
         cv2.cvtColor(g, cv2.COLOR_HSV2RGB, dst=f)
-        cv2.convertScaleAbs(f, dst=band)  # rounds and saturates to uint8
+        cv2.convertScaleAbs(f, dst=dst[y:y + rows])  # rounds and saturates to uint8
+    return dst
 
 
 class RandomErase:

@@ -106,16 +106,16 @@ def source_counts(mix: MixedDataset, order: np.ndarray) -> Counter:
 
 
 def test_weighted_draws_follow_the_shares(three):
-    mix = weighted(list(three), [0.5, 0.3, 0.2], epoch_size=37)
-    assert len(mix) == 63  # distinct samples; an epoch is epoch_size draws
-    expected = {"a": 18.5, "b": 11.1, "c": 7.4}
+    mix = weighted(list(three), [0.5, 0.3, 0.2])
+    assert len(mix) == 63  # distinct samples, and the number of draws per epoch
+    expected = {"a": 31.5, "b": 18.9, "c": 12.6}
     assert mix.epoch_counts() == pytest.approx(expected)
     assert mix.counts() == {"a": 3, "b": 10, "c": 50}
     totals = np.zeros(3)
-    epochs = 500
+    epochs = 400
     for epoch in range(epochs):
         order = mix.epoch_order(7, epoch)
-        assert len(order) == 37
+        assert len(order) == 63 and order.min() >= 0 and order.max() < 63
         per = source_counts(mix, order)
         for k, e in enumerate(expected.values()):
             assert np.floor(e) <= per[k] <= np.ceil(e)  # never off by more than the rounding
@@ -123,15 +123,17 @@ def test_weighted_draws_follow_the_shares(three):
         # Inside a source, draws run through whole permutations: no sample is drawn twice before all once.
         local = Counter(int(i) for i in order if mix.locate(int(i))[0] == 0)
         assert max(local.values()) - min(local.values()) <= 1 and len(local) == 3
+        local_c = Counter(int(i) for i in order if mix.locate(int(i))[0] == 2)
+        assert max(local_c.values()) == 1  # 12-13 of 50 samples, none twice
     means = totals / epochs
     np.testing.assert_allclose(means, list(expected.values()), atol=0.06)
     np.testing.assert_array_equal(mix.epoch_order(7, 3), mix.epoch_order(7, 3))
+    assert not np.array_equal(mix.epoch_order(7, 3), mix.epoch_order(7, 4))
 
 
-def test_weighted_default_epoch_and_shares_by_name(three):
+def test_weighted_shares_by_name_and_zero_shares(three):
     a, b, c = three
     mix = weighted([a, b, c], {"c": 1, "a": 1, "b": 2})
-    assert mix.epoch_size == 63
     assert mix.epoch_counts() == pytest.approx({"a": 15.75, "b": 31.5, "c": 15.75})
     counts = np.zeros(3)
     for epoch in range(200):
@@ -139,8 +141,8 @@ def test_weighted_default_epoch_and_shares_by_name(three):
         counts += [per[0], per[1], per[2]]
     np.testing.assert_allclose(counts / 200, [15.75, 31.5, 15.75], atol=0.1)
     # A zero share is allowed and never drawn.
-    zero = weighted([a, b], [0, 1], epoch_size=20)
-    assert source_counts(zero, zero.epoch_order(0, 0)) == Counter({1: 20})
+    zero = weighted([a, b], [0, 1])
+    assert source_counts(zero, zero.epoch_order(0, 0)) == Counter({1: 13})
 
 
 def test_weighted_routing_and_transform(three):
@@ -170,8 +172,6 @@ def test_bad_mixes_are_rejected(three):
         concat([a, b, a])
     with pytest.raises(DatasetError, match="at least one"):
         concat([])
-    with pytest.raises(DatasetError, match="epoch_size"):
-        weighted([a, b], [1, 1], epoch_size=0)
 
 
 def test_fingerprint_follows_children_order_and_weights(three, tmp_path):

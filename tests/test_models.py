@@ -12,7 +12,7 @@ from stereo.models.loss import sequence_loss
 from stereo.models.sgbm import fill_invalid_rows
 from stereo.transforms import normalize
 
-from train_toys import synthetic_dataset
+from train_toys import one_torch_thread, synthetic_dataset  # noqa: F401 (autouse fixture)
 
 TINY = {
     "lightstereo-s": dict(max_disp=32, stem=8, feat=16, width=8),

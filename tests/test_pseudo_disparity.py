@@ -156,3 +156,20 @@ def test_transformers_depth_runs_a_local_random_weight_model(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FormatError, match="not a loadable transformers"):
         TransformersDepth(tmp_path / "empty", device="cpu")
+
+    # the model as the depth source of a whole synthesis (no depth folder)
+    from stereo.datasets import build_dataset
+    from stereo.pseudo.synth import synthesize
+
+    images = tmp_path / "images"
+    images.mkdir()
+    cv2.imwrite(str(images / "a.png"), image[..., ::-1])
+    manifest = synthesize(images, None, tmp_path / "out", depth_model=tmp_path, fill="none", width=70, height=40)
+    sample = build_dataset("pseudo", tmp_path / "out")[0]
+    s = manifest["images"]["a"]["s"]
+    shifted = depth - depth.min() if depth.min() < 0 else depth
+    assert sample["disp"].max() <= s * (1 + 1e-5) and manifest["params"]["depth_model"] == str(tmp_path)
+    expected = s * shifted / shifted.max()  # the model's map, scaled; edge pixels were refilled by sharpening
+    kept = ~edge_mask(expected)
+    assert kept.mean() > 0.3
+    np.testing.assert_allclose(sample["disp"][kept], expected[kept], rtol=1e-4, atol=1e-4)

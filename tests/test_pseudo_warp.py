@@ -128,3 +128,19 @@ def test_agrees_with_a_pixel_by_pixel_oracle_on_random_scenes():
 def test_mismatched_sizes_are_a_clear_error():
     with pytest.raises(StereoError, match="disparity is 5x4, image is 6x4"):
         forward_warp(np.zeros((4, 6, 3), np.uint8), np.zeros((4, 5), np.float32))
+
+
+@pytest.mark.shared_data
+def test_warping_a_real_left_view_by_its_gt_reproduces_the_real_right_view(shared_data):
+    from stereo.io import read_image, read_pfm
+
+    root = shared_data / "SceneFlow" / "FlyingThings3D"
+    left = read_image(root / "frames_cleanpass/TEST/A/0032/left/0006.png")
+    right = read_image(root / "frames_cleanpass/TEST/A/0032/right/0006.png")
+    disp = read_pfm(root / "disparity/TEST/A/0032/left/0006.pfm")
+    warped, holes = forward_warp(left, disp)
+    seen = ~holes
+    error = np.abs(warped[seen].astype(float) - right[seen]).mean()
+    baseline = np.abs(left[seen].astype(float) - right[seen]).mean()  # zero disparity
+    assert error < 0.15 * baseline  # measured: 0.07
+    assert 0.01 < holes.mean() < 0.3  # disocclusions and the border band, not a failed warp

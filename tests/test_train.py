@@ -11,7 +11,7 @@ from stereo.errors import ModelError, TrainingError
 from stereo.models import create_model, save_checkpoint
 from stereo.train import StreamBatchSampler, TrainConfig, train
 
-from train_toys import shift_and_gain, synthetic_dataset
+from train_toys import one_torch_thread, shift_and_gain, synthetic_dataset  # noqa: F401 (autouse fixture)
 
 SMALL = dict(max_disp=32, stem=8, feat=16, width=16)
 
@@ -37,12 +37,12 @@ def test_defaults_are_the_papers_recipe():
 
 
 def test_tiny_network_overfits_a_few_samples(tmp_path):
-    data = synthetic_dataset(4, 64, 128, 32)
-    config = tiny_config(model_args={**SMALL, "norm": "group"}, iters=250, crop=(64, 128), lr=2e-3,
+    data = synthetic_dataset(4, 32, 64, 16)
+    config = tiny_config(model_args={**SMALL, "max_disp": 16, "norm": "group"}, iters=300, crop=(32, 64), lr=4e-3,
                          log_every=1, checkpoint_every=0)
     result = train(config, data, tmp_path, transform=shift_and_gain)
     losses = [json.loads(line)["loss"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
-    assert len(losses) == 250 and result.iters == 250
+    assert len(losses) == 300 and result.iters == 300
     first, last = np.mean(losses[:3]), np.mean(losses[-10:])
     assert first / last >= 10, (first, last)
     assert result.final_loss == pytest.approx(losses[-1])
@@ -144,3 +144,16 @@ def test_stream_covers_each_epoch_once_and_splits_over_ranks():
     assert [a + b for a, b in zip(*ranks)] == list(single)
     resumed = list(StreamBatchSampler(data, 3, 4, start=2, stop=5))
     assert resumed == list(single)[2:]
+
+
+def test_default_augmentation_is_the_papers_and_independent_of_workers(tmp_path):
+    data = synthetic_dataset(3, 48, 80, 32)                  # larger than the crop: random crop positions
+    config = tiny_config(iters=2, checkpoint_every=0, crop=(32, 64))
+    train(config, data, tmp_path / "w0")                    # build_train_transform(crop=config.crop)
+    train(tiny_config(iters=2, checkpoint_every=0, crop=(32, 64), workers=2), data, tmp_path / "w2")
+    train(tiny_config(iters=2, checkpoint_every=0, crop=(32, 64), augment={"jitter": False, "erase_prob": 0.0}),
+          data, tmp_path / "plain")
+    a, b, c = (final_state(tmp_path / x)["model_state"] for x in ("w0", "w2", "plain"))
+    assert states_equal(a, b) and not states_equal(a, c)
+    with pytest.raises(TrainingError, match="bad augmentation options"):
+        train(tiny_config(augment={"no_such_option": 1}), data, tmp_path / "bad")

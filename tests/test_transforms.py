@@ -7,8 +7,16 @@ import numpy as np
 import pytest
 
 from stereo.errors import StereoError
-from stereo.transforms import (ColorJitter, Compose, RandomCrop, RandomErase, apply_jitter,
-                               build_train_transform, collate)
+from stereo.transforms import (
+    ColorJitter,
+    Compose,
+    RandomCrop,
+    RandomErase,
+    apply_jitter,
+    build_train_transform,
+    collate,
+    rotate_hue,
+)
 
 
 def ramp_sample(h: int, w: int) -> dict:
@@ -112,7 +120,7 @@ def test_contrast_zero_gives_the_pooled_mean_grey_on_both_images():
     right = np.full((4, 4, 3), (20, 40, 60), np.uint8)
     params = {"order": [1], "brightness": 1.0, "contrast": 0.0, "saturation": 1.0, "hue": 0.0}
     out_l, out_r = apply_jitter([left, right], params)
-    grey = lambda c: 0.2989 * c[0] + 0.587 * c[1] + 0.114 * c[2]  # noqa: E731
+    grey = lambda c: 0.2989 * c[0] + 0.587 * c[1] + 0.114 * c[2]
     pooled = (grey((200, 100, 50)) + grey((20, 40, 60))) / 2
     assert (out_l == round(pooled)).all() and (out_r == round(pooled)).all()
 
@@ -138,6 +146,17 @@ def test_hue_rotation_matches_colorsys():
     red = np.full((2, 2, 3), (255, 0, 0), np.uint8)
     (green,) = apply_jitter([red], {"order": [3], "brightness": 1, "contrast": 1, "saturation": 1, "hue": 1 / 3})
     assert (green == (0, 255, 0)).all()
+
+
+def test_banded_hue_rotation_equals_the_whole_image_rotation():
+    img = np.random.default_rng(6).integers(0, 256, (70, 9, 3), dtype=np.uint8)  # 70 rows: a partial last band
+    want = np.array([[np.array(colorsys.hsv_to_rgb((h + 0.05) % 1.0, s, v)) * 255
+                      for h, s, v in (colorsys.rgb_to_hsv(*(px / 255.0)) for px in row)] for row in img])
+    out = rotate_hue(img, 0.05 * 360.0)
+    assert np.abs(out - want).max() <= 0.51 + 1e-3
+    inplace = img.copy()
+    rotate_hue(inplace, 0.05 * 360.0, dst=inplace)
+    np.testing.assert_array_equal(inplace, out)
 
 
 def test_jitter_factors_stay_in_the_paper_ranges():
@@ -262,3 +281,40 @@ def test_augmented_samples_collate_into_a_batch():
     for k in range(3):
         assert int(batch["valid"][k].sum()) in window_counts
         assert int(batch["valid"][k, 0].any(dim=1).sum()) == 30
+
+
+def test_train_transform_leaves_the_decoded_sample_untouched():
+    s = ramp_sample(50, 70)
+    s["right"] = np.random.default_rng(0).integers(0, 256, (50, 70, 3), dtype=np.uint8)
+    before = {k: s[k].copy() for k in ("left", "right", "disp", "valid", "nocc")}
+    for jitter in (True, False):
+        t = build_train_transform(crop=(32, 48), jitter=jitter, erase_prob=1.0, erase_size=(5, 9))
+        for seed in range(5):
+            t(s, np.random.default_rng(seed))
+    for k, v in before.items():
+        np.testing.assert_array_equal(s[k], v)
+
+
+def test_crop_and_pad_on_the_real_kitti_sample(shared_data):
+    from stereo.datasets import build_dataset
+
+    ds = build_dataset("kitti15", shared_data / "KITTI2015", subset=True)
+    full = ds[0]
+    assert full["left"].shape == (375, 1242, 3)
+    for size in ((352, 640), (384, 1248)):  # the paper's crop; larger than KITTI in both axes (padding)
+        t = build_train_transform(crop=size, jitter=False, erase_prob=0)
+        out = ds.with_transform(t)[(0, 11)]
+        # Replay the crop's two draws (rows, then columns) with the same seed.
+        rng = np.random.default_rng(11)
+        dy, dx = (int(rng.integers(0, abs(a - b) + 1)) for a, b in ((375, size[0]), (1242, size[1])))
+        assert out["disp"].shape == size and out["valid"].shape == size
+        if size[0] <= 375:
+            win = (slice(dy, dy + size[0]), slice(dx, dx + size[1]))
+            for key in ("left", "right", "disp", "valid", "nocc"):
+                np.testing.assert_array_equal(out[key], full[key][win])
+        else:
+            inside = (slice(dy, dy + 375), slice(dx, dx + 1242))
+            for key in ("left", "right", "disp", "valid", "nocc"):
+                np.testing.assert_array_equal(out[key][inside], full[key])
+            assert int(out["valid"].sum()) == int(full["valid"].sum()) == 55068
+            assert float(out["disp"].sum()) == pytest.approx(float(full["disp"].sum()))

@@ -108,3 +108,16 @@ class NanAfter(TinyStereo):
 
 def not_a_module():
     return "not a model"
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tests run on shared, oversubscribed CPUs where intra-op thread pools spin and slow tiny ops down
+    by 10x or more; one thread keeps them fast (and results do not depend on it)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

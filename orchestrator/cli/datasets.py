@@ -47,7 +47,7 @@ def register(subparsers) -> None:
         description="Statistics of a dataset (the paper's dataset table and disparity histogram): sample count, "
                     "resolutions, pixels with GT, disparity min/max/mean/median over valid GT, histogram.")
     _common(stats)
-    stats.add_argument("--limit", type=int, default=None, help="read only the first N samples")
+    stats.add_argument("--limit", type=int, default=None, help="read N samples spread evenly over the dataset (default: all)")
     parser.set_defaults(func=run)
 
 
@@ -72,7 +72,13 @@ def _dataset(args):
     if args.workers < 1:
         raise StereoError(f"--workers must be >= 1, got {args.workers}")
     params = dict(args.params)
-    return resolve_dataset(args, params=params) if params else resolve_dataset(args)
+    if not params:
+        return resolve_dataset(args)
+    if not args.format and args.name:  # --param adds to (not replaces) the configured dataset's params
+        from orchestrator.config import load_config_from_args
+        configured = load_config_from_args(args).dataset(args.name).option_fields().get("params") or {}
+        params = {**configured, **params}
+    return resolve_dataset(args, params=params)
 
 
 def _read(ds, index: int) -> str | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from orchestrator.cli.common import add_dataset_arguments, emit_json, progress, resolve_dataset
@@ -16,12 +17,12 @@ Predictor (exactly one):
                                <name> = the sample's name (KITTI 000046_10, MiddEval3 Motorcycle, ETH3D
                                delivery_area_1l); --save-predictions writes this layout.
 
-Protocols (--protocol; results always name theirs):
+Protocols (--protocol, default: the configuration's for a configured NAME; results always name theirs):
   stereo-anything (default, the paper): 0 < gt < 192; KITTI D1 on all GT pixels (disp_occ), Middlebury Bad 2 and
                   ETH3D Bad 1 on non-occluded pixels; percentage per image, then the mean; KITTI padded to
                   384x1248, others to a multiple of 32.
   igev:           KITTI >3 px pooled over all pixels (reported as metric "bad3"), Middlebury nocc Bad 2,
-                  ETH3D nocc Bad 1 (no 192 cap), per image.
+                  ETH3D nocc Bad 1 (no 192 cap), per image; inputs padded (centred) to a multiple of 32.
   raft-stereo:    KITTI gt > 0, >3 px pooled ("bad3"); Middlebury Bad 2 / ETH3D Bad 1 on every GT pixel
                   (occluded included), no 192 cap, per image.
 An image without any scored pixel gets null metrics, is left out of the mean and is reported on stderr.
@@ -29,7 +30,7 @@ An image without any scored pixel gets null metrics, is left out of the mean and
 Examples:
   orchestrate evaluate --benchmark kitti15 --format kitti15 --root data/KITTI2015 --checkpoint runs/x/final.pt
   orchestrate evaluate --benchmark middlebury --format middlebury --root data/MiddEval3 --model sgbm --json
-  orchestrate evaluate kitti15 --predictions preds/ --protocol igev
+  orchestrate evaluate KITTI2015 --predictions preds/ --protocol igev   (a dataset named in experiments.yaml)
 """
 
 
@@ -41,15 +42,17 @@ def register(subparsers) -> None:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_dataset_arguments(p)
     p.add_argument("--benchmark", default=None, metavar="B",
-                   help="kitti12 | kitti15 | middlebury | eth3d (default: the dataset's format, when it is one)")
+                   help="kitti12 | kitti15 | middlebury | eth3d (default: a configured NAME's benchmark, or the "
+                        "dataset's format when it is one)")
     p.add_argument("--checkpoint", metavar="C", help="model checkpoint (.pt) written by `orchestrate train`")
     p.add_argument("--model", metavar="M", help="model name: with --checkpoint a check, alone an untrained "
                                                 "baseline such as sgbm")
     p.add_argument("--model-args", metavar="JSON", default=None,
                    help="arguments of an untrained --model, as a JSON object (e.g. '{\"block_size\": 7}')")
     p.add_argument("--predictions", metavar="DIR", help="score the disparity files in DIR instead of a model")
-    p.add_argument("--protocol", default="stereo-anything", metavar="P",
-                   help="stereo-anything (default) | igev | raft-stereo")
+    p.add_argument("--protocol", default=None, metavar="P",
+                   help="stereo-anything | igev | raft-stereo (default: the configuration's protocol for a "
+                        "configured NAME, else stereo-anything)")
     p.add_argument("--save-predictions", metavar="DIR", help="write each prediction as DIR/<name>.pfm")
     p.add_argument("--save-colour", metavar="DIR", help="write colour-mapped predictions as DIR/<name>.png")
     p.add_argument("--device", default="auto", help="auto (cuda when available) | cpu | cuda | cuda:N")
@@ -103,7 +106,17 @@ def _predictor(args):
     return model
 
 
-def _benchmark(args, dataset) -> str:
+def _configured(args) -> tuple[str | None, str | None]:
+    """(benchmark, protocol) that a configured NAME brings with it; (None, None) with --format/--root."""
+    if getattr(args, "format", None) or not getattr(args, "name", None):
+        return None, None
+    from orchestrator.config import load_config_from_args
+
+    config = load_config_from_args(args)
+    return config.dataset(args.name).benchmark, config.protocol
+
+
+def _benchmark(args, dataset, configured: str | None) -> str:
     from stereo.errors import EvaluationError
     from stereo.protocols import BENCHMARKS
 
@@ -111,6 +124,8 @@ def _benchmark(args, dataset) -> str:
         if args.benchmark not in BENCHMARKS:
             raise EvaluationError(f"unknown benchmark {args.benchmark!r}; known: {', '.join(BENCHMARKS)}")
         return args.benchmark
+    if configured in BENCHMARKS:
+        return configured
     family = getattr(getattr(dataset, "family", None), "id", None)
     if family in BENCHMARKS:
         return family
@@ -121,7 +136,7 @@ def _benchmark(args, dataset) -> str:
 def format_table(result) -> str:
     """A readable per-image table with the mean and the headline metric."""
     def fmt(x):
-        return "   n/a" if x != x else f"{x:6.2f}"
+        return "   n/a" if math.isnan(x) else f"{x:6.2f}"
     width = max([len("mean"), *(len(im.name) for im in result.images)])
     head = f"{'image':<{width}}  {'pixels':>8}  {'EPE':>6}  {'D1':>6}  {'Bad1':>6}  {'Bad2':>6}  {'Bad3':>6}"
     lines = [head, "-" * len(head)]
@@ -138,13 +153,14 @@ def format_table(result) -> str:
 
 def run(args) -> int:
     from stereo.evaluate import evaluate
-    from stereo.protocols import get_protocol
+    from stereo.protocols import DEFAULT_PROTOCOL, get_protocol
 
-    protocol = get_protocol(args.protocol)
+    configured_benchmark, configured_protocol = _configured(args)
+    protocol = get_protocol(args.protocol or configured_protocol or DEFAULT_PROTOCOL)
     device = _device(args.device) if not args.predictions else None
     predictor = _predictor(args)
     dataset = resolve_dataset(args)
-    benchmark = _benchmark(args, dataset)
+    benchmark = _benchmark(args, dataset, configured_benchmark)
     result = evaluate(predictor, dataset, benchmark, protocol, save_predictions=args.save_predictions,
                       save_colour=args.save_colour, progress=progress, device=device, precision=args.precision)
     if result.empty_images:

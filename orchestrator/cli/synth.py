@@ -29,7 +29,7 @@ Examples:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "synth", help="pseudo-stereo pairs from monocular images and depth (forward warp + hole filling)",
-        description="Monocular depth -> disparity (s ~ U[50,192], 1%% wide) -> sharpening -> z-buffered "
+        description="Monocular depth -> disparity (s ~ U[50,192], 1% wide) -> sharpening -> z-buffered "
                     "forward warp -> hole filling, written in the `pseudo` dataset layout.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", required=True, metavar="DIR", help="folder of images (searched recursively)")

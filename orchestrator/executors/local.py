@@ -8,12 +8,17 @@ killed orchestrator never leaves a training running that a restarted one would r
 """
 from __future__ import annotations
 
+import json
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
+from typing import Callable
 
 from orchestrator.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result
 
@@ -33,28 +38,97 @@ def detect_gpus() -> list[str]:
         return []
 
 
+def _parent_death_signal() -> None:
+    """In a child before exec: receive SIGTERM when the orchestrator dies (Linux)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
+        except OSError:
+            pass
+
+
+class ForkServer:
+    """Client of `orchestrator.executors.forkserver`: starts jobs by forking a warm process (milliseconds
+    instead of the seconds a fresh Python with torch takes)."""
+
+    def __init__(self, python: str, env: dict, timeout: float = 300.0):
+        self.proc = subprocess.Popen([python, "-m", "orchestrator.executors.forkserver"], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
+                                     preexec_fn=_parent_death_signal)
+        self.exits: dict[int, int] = {}
+        self._replies: "queue.Queue[dict]" = queue.Queue()
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self._timeout = timeout
+        self._ready = False
+
+    def wait_ready(self) -> None:
+        """Block until the server has imported everything (it warms up while the orchestrator plans)."""
+        if not self._ready:
+            first = self._reply(self._timeout)
+            if "ready" not in first:
+                raise RuntimeError(f"fork server did not start: {first}")
+            self._ready = True
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if "exit" in msg:
+                self.exits[int(msg["exit"])] = int(msg["status"])
+            else:
+                self._replies.put(msg)
+        self._replies.put({"closed": True})
+
+    def _reply(self, timeout: float) -> dict:
+        try:
+            return self._replies.get(timeout=timeout)
+        except queue.Empty:
+            raise RuntimeError("fork server did not answer") from None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def spawn(self, run_dir: Path, env: dict, log: Path) -> int:
+        self.wait_ready()
+        with self._lock:
+            self.proc.stdin.write((json.dumps({"run_dir": str(run_dir), "env": env, "log": str(log)}) + "\n").encode())
+            self.proc.stdin.flush()
+            reply = self._reply(60.0)
+        if "pid" not in reply:
+            raise RuntimeError(f"fork server failed: {reply}")
+        return int(reply["pid"])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.close()  # the server stops its children and exits at end of input
+                self.proc.wait(5)
+            except (OSError, subprocess.TimeoutExpired):
+                self.proc.kill()
+                self.proc.wait()
+
+
 class LocalJob(Job):
-    def __init__(self, task: Task, process: subprocess.Popen | None, pid: int, executor: "LocalExecutor",
-                 resources: tuple):
+    """A job on this machine. `poll()` gives its exit status (None while it runs): from the Popen, from the
+    fork server's reports, or (re-attached) from /proc."""
+
+    def __init__(self, task: Task, pid: int, executor: "LocalExecutor", resources: tuple,
+                 poll: Callable[[], int | None]):
         super().__init__(task, f"local:{socket.gethostname()}:{pid}")
-        self.process, self.pid, self.executor, self.resources = process, pid, executor, resources
+        self.pid, self.executor, self.resources, self._poll = pid, executor, resources, poll
+        self.returncode: int | None = None
         self._cancelled = False
         self._state: JobState | None = None
 
     def _alive(self) -> bool:
-        if self.process is not None:
-            return self.process.poll() is None
-        try:
-            os.kill(self.pid, 0)
-        except ProcessLookupError:
-            return False
-        except PermissionError:
-            return True
-        try:  # a zombie or a reused pid is not our job
-            stat = Path(f"/proc/{self.pid}/stat").read_text()
-            return stat.split(")")[-1].split()[0] != "Z"
-        except OSError:
-            return True
+        if self.returncode is None:
+            self.returncode = self._poll()
+        return self.returncode is None
 
     def state(self) -> JobState:
         if self._state is not None:
@@ -72,9 +146,9 @@ class LocalJob(Job):
         return state
 
     def exit_detail(self) -> str:
-        if self.process is None or self.process.returncode is None:
+        rc = self.returncode
+        if rc is None:
             return ""
-        rc = self.process.returncode
         if rc < 0:
             try:
                 return f", killed by {signal.Signals(-rc).name}"
@@ -86,23 +160,33 @@ class LocalJob(Job):
         if not self._alive():
             return
         self._cancelled = True
-        try:
-            os.killpg(self.pid, signal.SIGTERM)
-        except (ProcessLookupError, PermissionError):
+        for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
             try:
-                os.kill(self.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        if self.process is not None:
-            try:
-                self.process.wait(grace)
-            except subprocess.TimeoutExpired:
+                os.killpg(self.pid, sig)
+            except (ProcessLookupError, PermissionError):
                 try:
-                    os.killpg(self.pid, signal.SIGKILL)
+                    os.kill(self.pid, sig)
                 except ProcessLookupError:
                     pass
-                self.process.wait()
+            deadline = time.monotonic() + wait
+            while time.monotonic() < deadline and self._alive():
+                time.sleep(0.02)
+            if not self._alive():
+                break
         self.state()
+
+
+def _proc_poll(pid: int, run_dir: Path) -> Callable[[], int | None]:
+    """Exit status of a process that is not our child: None while it runs in `run_dir`, else -1 (unknown)."""
+    def poll() -> int | None:
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            if stat.split(")")[-1].split()[0] == "Z":
+                return -1
+            return None if os.readlink(f"/proc/{pid}/cwd") == str(run_dir) else -1
+        except OSError:
+            return -1
+    return poll
 
 
 class LocalExecutor(Executor):
@@ -111,7 +195,7 @@ class LocalExecutor(Executor):
     name = "local"
 
     def __init__(self, gpu_ids: list[str] | None = None, gpus_per_run: int = 1, cpu_slots: int = 1,
-                 threads: int | None = None, python: str | None = None):
+                 threads: int | None = None, python: str | None = None, warm: bool = True):
         self.gpu_ids = list(gpu_ids or [])
         self.gpus_per_run = max(1, gpus_per_run) if self.gpu_ids else 0
         self.cpu_slots = max(1, cpu_slots)
@@ -120,6 +204,8 @@ class LocalExecutor(Executor):
         self._free_gpus = list(self.gpu_ids)
         self._free_cpu = self.cpu_slots
         self._jobs: dict[int, LocalJob] = {}
+        self.warm = warm and sys.platform.startswith("linux")
+        self._fork: ForkServer | None = None
 
     @classmethod
     def from_config(cls, config, gpu_ids: list[str] | None = None) -> "LocalExecutor":
@@ -127,7 +213,7 @@ class LocalExecutor(Executor):
         gpus = [] if ex.gpus == 0 else (detect_gpus() if gpu_ids is None else gpu_ids)
         slots = ex.slots or (1 if not gpus else max(1, (os.cpu_count() or 2) // 4))
         threads = ex.threads or (max(1, (os.cpu_count() or 1) // slots) if not gpus else None)
-        return cls(gpus, ex.gpus, slots, threads)
+        return cls(gpus, ex.gpus, slots, threads).start()
 
     def capacity(self) -> int:
         return len(self.gpu_ids) + self.cpu_slots if self.gpu_ids else self.cpu_slots
@@ -154,11 +240,9 @@ class LocalExecutor(Executor):
             self._free_cpu += 1
 
     def _environment(self, task: Task, gpus: list[str]) -> dict:
-        env = dict(os.environ)
+        env = self._environment_base()
         env.update({k: str(v) for k, v in task.env.items()})
         env[PARENT_ENV] = str(os.getpid())
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
-                                                               if p])
         env["PYTHONUNBUFFERED"] = "1"
         if gpus:
             env["CUDA_VISIBLE_DEVICES"] = ",".join(gpus)
@@ -167,6 +251,29 @@ class LocalExecutor(Executor):
             if self.threads:
                 for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "ORCHESTRATOR_THREADS"):
                     env[var] = str(self.threads)
+        return env
+
+    def _server(self) -> ForkServer | None:
+        """The fork server (started on first use); None when disabled or it cannot start (plain processes)."""
+        if not self.warm:
+            return None
+        if self._fork is None or not self._fork.alive():
+            try:
+                self._fork = ForkServer(self.python, self._environment_base())
+            except (OSError, RuntimeError):
+                self.warm = False
+                self._fork = None
+        return self._fork
+
+    def start(self) -> "LocalExecutor":
+        """Start warming the fork server now, in the background, while the orchestrator plans."""
+        self._server()
+        return self
+
+    def _environment_base(self) -> dict:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
+                                                               if p])
         return env
 
     def submit(self, task: Task) -> LocalJob:
@@ -179,33 +286,44 @@ class LocalExecutor(Executor):
         else:
             gpus, resources = [], ("cpu", 1)
             self._free_cpu -= 1
-        task.write()
-        cmd = [self.python, "-m", "orchestrator.jobs", str(task.run_dir)]
-        if len(gpus) > 1 and task.kind in ("pretrain", "finetune", "mix"):
-            cmd = [self.python, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={len(gpus)}",
-                   "-m", "orchestrator.jobs", str(task.run_dir)]
-        log = open(task.run_dir / JOB_LOG, "ab")
         try:
-            process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       env=self._environment(task, gpus), cwd=str(task.run_dir),
-                                       start_new_session=True)
-        except OSError:
+            task.write()
+            env = self._environment(task, gpus)
+            ddp = len(gpus) > 1 and task.kind in ("pretrain", "finetune", "mix")
+            server = None if ddp else self._server()
+            pid = None
+            if server is not None:
+                try:
+                    pid = server.spawn(task.run_dir, env, task.run_dir / JOB_LOG)
+                    poll = lambda: server.exits.get(pid)  # noqa: E731
+                except (OSError, RuntimeError, ValueError):  # the server died: plain processes from now on
+                    self.warm, pid = False, None
+            if pid is None:
+                cmd = [self.python, "-m", "orchestrator.jobs", str(task.run_dir)]
+                if ddp:
+                    cmd = [self.python, "-m", "torch.distributed.run", "--standalone",
+                           f"--nproc_per_node={len(gpus)}", "-m", "orchestrator.jobs", str(task.run_dir)]
+                with open(task.run_dir / JOB_LOG, "ab") as log:
+                    process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                               env=env, cwd=str(task.run_dir), start_new_session=True,
+                                               preexec_fn=_parent_death_signal)
+                pid, poll = process.pid, process.poll
+        except BaseException:
             self._give_back(resources)
             raise
-        finally:
-            log.close()
-        job = LocalJob(task, process, process.pid, self, resources)
-        self._jobs[process.pid] = job
+        job = LocalJob(task, pid, self, resources, poll)
+        self._jobs[pid] = job
         return job
 
     def _give_back(self, resources: tuple) -> None:
         if resources[0] == "gpu":
             self._free_gpus.extend(resources[1])
-        else:
+        elif resources[0] == "cpu":
             self._free_cpu += 1
 
     def attach(self, job_id: str, task: Task) -> LocalJob | None:
-        """A still-running job of this host (an orchestrator that died without taking its child along)."""
+        """A still-running job of this host (an orchestrator that died without taking its child along): a
+        process with that pid whose working directory is the task's run folder."""
         try:
             kind, host, pid_text = job_id.split(":")
             pid = int(pid_text)
@@ -213,15 +331,14 @@ class LocalExecutor(Executor):
             return None
         if kind != "local" or host != socket.gethostname():
             return None
-        try:
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except OSError:
+        poll = _proc_poll(pid, Path(task.run_dir).resolve())
+        if poll() is not None:
             return None
-        if str(task.run_dir).encode() not in cmdline:
-            return None
-        job = LocalJob(task, None, pid, self, ("none", None))
-        return job if job.state() == JobState.RUNNING else None
+        return LocalJob(task, pid, self, ("none", None), poll)
 
     def close(self) -> None:
         for job in list(self._jobs.values()):
             job.cancel()
+        if self._fork is not None:
+            self._fork.close()
+            self._fork = None

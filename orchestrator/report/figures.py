@@ -19,13 +19,13 @@ from orchestrator.report.tables import pick_baseline, rank_rows
 HISTOGRAM_MASS = 0.995
 
 
-def _save(fig: Figure, stem: Path, formats: tuple[str, ...]) -> list[Path]:
+def _save(fig: Figure, stem: Path, formats: tuple[str, ...], tight: bool = True) -> list[Path]:
     FigureCanvasAgg(fig)
     stem.parent.mkdir(parents=True, exist_ok=True)
     out = []
     for f in formats:
         path = stem.with_suffix("." + f)
-        fig.savefig(path, dpi=120, bbox_inches="tight")
+        fig.savefig(path, dpi=120, bbox_inches="tight" if tight else None)
         out.append(path)
     return out
 
@@ -37,8 +37,11 @@ def disparity_histograms(datasets: list[DatasetInfo], stem: Path, formats=("png"
         return []
     cols = min(4, len(shown))
     rows = math.ceil(len(shown) / cols)
-    fig = Figure(figsize=(3.4 * cols, 2.6 * rows), layout="constrained")
-    axes = fig.subplots(rows, cols, squeeze=False)
+    # a fixed grid instead of a layout engine: with a dozen panels, measuring every tick label dominates
+    fig = Figure(figsize=(3.4 * cols, 2.6 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False, gridspec_kw={
+        "left": 0.5 / (3.4 * cols), "right": 1 - 0.1 / (3.4 * cols), "bottom": 0.45 / (2.6 * rows),
+        "top": 1 - 0.3 / (2.6 * rows), "wspace": 0.35, "hspace": 0.55})
     for ax, info in zip(axes.flat, shown):
         hist = info.stats["histogram"]
         edges = np.asarray(hist["edges"], float)
@@ -46,8 +49,8 @@ def disparity_histograms(datasets: list[DatasetInfo], stem: Path, formats=("png"
         percent = 100 * counts / max(counts.sum(), 1)
         cut = int(np.searchsorted(np.cumsum(percent) / 100, HISTOGRAM_MASS)) + 1
         cut = min(max(cut, 1), len(counts))
-        ax.bar(edges[:cut], percent[:cut], width=np.diff(edges)[:cut], align="edge",
-               color="tab:red" if info.role == "benchmark" else "tab:blue")
+        ax.stairs(percent[:cut], edges[:cut + 1], fill=True,
+                  color="tab:red" if info.role == "benchmark" else "tab:blue")
         ax.set_title(f"{info.name}" + (" (test)" if info.role == "benchmark" else ""), fontsize=10)
         ax.set_xlim(edges[0], edges[cut])
         ax.set_xlabel("disparity (px)", fontsize=8)
@@ -55,7 +58,7 @@ def disparity_histograms(datasets: list[DatasetInfo], stem: Path, formats=("png"
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(shown):]:
         ax.set_visible(False)
-    return _save(fig, stem, formats)
+    return _save(fig, stem, formats, tight=False)
 
 
 def mix_curve(data: ReportData, stem: Path, formats=("png",)) -> list[Path]:
@@ -98,13 +101,16 @@ def read_disparity(path: Path) -> np.ndarray:
 
 
 def default_runs(data: ReportData, limit: int = 3) -> list[str]:
-    """The runs a qualitative grid shows by default: the baseline, the best single run, the best mix."""
+    """The runs a qualitative grid shows by default, among those with stored predictions: the baseline, the
+    best single run, the best mix."""
+    predicted = {p.row for p in data.predictions if Path(p.path).is_file()}
     names = []
     base = pick_baseline(data)
-    if base is not None and not base.imported:
+    if base is not None and not base.imported and base.name in predicted:
         names.append(base.name)
     for kind in ("single", "mix"):
-        ranked = [s for s in rank_rows(data.of_kind(kind, imported=False), data.benchmarks) if s.rank]
+        rows = [r for r in data.of_kind(kind, imported=False) if r.name in predicted]
+        ranked = [s for s in rank_rows(rows, data.benchmarks) if s.rank]
         if ranked:
             names.append(ranked[0].row.name)
     return names[:limit]
@@ -117,7 +123,8 @@ def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[
     from stereo import io
 
     runs = runs or default_runs(data)
-    by_key = {(p.row, p.benchmark, p.image): p.path for p in data.predictions}
+    # files removed since (a cleaned run folder) are left out rather than failing the whole report
+    by_key = {(p.row, p.benchmark, p.image): p.path for p in data.predictions if Path(p.path).is_file()}
     images = []
     for b in data.benchmarks:
         names = sorted({p.image for p in data.predictions if p.benchmark == b})
@@ -127,10 +134,12 @@ def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[
         return []
     with_left = any((b, n) in data.left_images for b, n in images)
     cols = len(runs) + int(with_left)
-    fig = Figure(figsize=(3.2 * cols, 2.2 * len(images)), layout="constrained")
-    axes = fig.subplots(len(images), cols, squeeze=False)
-    for i, (b, n) in enumerate(images):
-        preds = [read_disparity(Path(by_key[(r, b, n)])) for r in runs]
+    loaded = [[read_disparity(Path(by_key[(r, b, n)])) for r in runs] for b, n in images]
+    # rows as tall as their images at 3.2 in per column (KITTI is 3.3:1, Middlebury about 1.4:1), plus titles
+    heights = [3.2 * preds[0].shape[0] / preds[0].shape[1] + 0.45 for preds in loaded]
+    fig = Figure(figsize=(3.2 * cols + 0.8, sum(heights)), layout="constrained")
+    axes = fig.subplots(len(images), cols, squeeze=False, gridspec_kw={"height_ratios": heights})
+    for i, ((b, n), preds) in enumerate(zip(images, loaded)):
         finite = np.concatenate([p[np.isfinite(p)].ravel() for p in preds])
         vmin, vmax = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
         j = 0
@@ -143,9 +152,10 @@ def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[
             j = 1
         for r, pred in zip(runs, preds):
             ax = axes[i, j]
-            ax.imshow(pred, cmap="magma", vmin=vmin, vmax=max(vmax, vmin + 1e-6))
+            shown = ax.imshow(pred, cmap="magma", vmin=vmin, vmax=max(vmax, vmin + 1e-6))
             ax.set_title(r if with_left else f"{r} — {data.label(b)} {n}", fontsize=9)
             j += 1
+        fig.colorbar(shown, ax=axes[i, -1], fraction=0.05, pad=0.02).set_label("disparity (px)", fontsize=8)
         for ax in axes[i]:
             ax.set_xticks([])
             ax.set_yticks([])

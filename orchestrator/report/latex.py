@@ -1,13 +1,17 @@
 """LaTeX spelling of a `Table` (booktabs rules, alternating grey rows, OliveGreen/red, \\checkmark) and the
-standalone document that includes every table and figure."""
+standalone document that includes every table and figure.
+
+The document needs only booktabs, xcolor (dvipsnames), colortbl, amssymb, graphicx and geometry; Latin Modern
+(T1) is used when installed (Debian: lmodern, only recommended by TeX Live), Computer Modern otherwise.
+Glyph-to-Unicode maps are switched on so that the PDF's text (pdftotext, copy and paste) keeps the numbers,
+dashes and ligatures."""
 from __future__ import annotations
 
 from orchestrator.report.table import MISSING, Cell, Table
 
 PREAMBLE = r"""\documentclass{article}
-\usepackage[T1]{fontenc}
+\IfFileExists{lmodern.sty}{\usepackage[T1]{fontenc}\usepackage{lmodern}}{}
 \usepackage[utf8]{inputenc}
-\usepackage{lmodern}
 \ifdefined\pdfgentounicode\input{glyphtounicode}\pdfgentounicode=1\fi
 \usepackage[margin=2cm]{geometry}
 \usepackage{booktabs}
@@ -26,7 +30,7 @@ _SYMBOLS = {
 _MARKS = {"*": r"$^{*}$", "†": r"$^\dagger$", "≈": r"$^{\approx}$"}
 _COLORS = {"better": "OliveGreen", "worse": "red"}
 ROW_SHADE = r"\rowcolor{gray!10}"
-#: Tables wider than this many columns are scaled to the text width.
+#: Tables with more columns than this are shrunk to the text width when they would overflow it.
 WIDE = 8
 
 
@@ -38,8 +42,8 @@ def escape(text: str) -> str:
 def cell(c: Cell) -> str:
     """One cell: value or text, then bold/underline, colour, interval and mark."""
     if c.delta is not None:
-        arrow = r"\downarrow" if c.delta <= 0 else r"\uparrow"
-        return f"${{\\color{{red}}{arrow} {Cell(value=abs(c.delta)).number()}}}$"
+        size = Cell(value=abs(c.delta)).number()
+        return f"${{\\color{{red}}\\downarrow {size}}}$" if c.delta <= 0 else f"$\\uparrow {size}$"
     if c.value is not None:
         out = c.number()
     elif c.text is not None:
@@ -75,7 +79,7 @@ def render_table(table: Table) -> str:
              f"\\label{{tab:{table.key}}}"]
     wide = n > WIDE
     if wide:
-        lines.append(r"\resizebox{\linewidth}{!}{%")
+        lines.append(r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%")
     lines += [f"\\begin{{tabular}}{{{table.align}}}", r"\toprule",
               " & ".join(escape(h) for h in table.columns) + r" \\", r"\midrule"]
     shade = False

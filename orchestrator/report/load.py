@@ -19,8 +19,10 @@ from orchestrator.report.render import ReportError
 ROW_ROLES = ("baseline", "single", "mix", "custom")
 
 
-def _config_datasets(config: dict) -> list[DatasetInfo]:
-    """The configured datasets (pretraining, training, benchmarks) with label and metadata, config order."""
+def config_datasets(config: dict) -> list[DatasetInfo]:
+    """The configured datasets (pretraining, training, benchmarks) with label and metadata, config order.
+    A dataset's `metadata.group` puts its single runs in a generic table of that name (pseudo-stereo sources
+    with a `synth` block are grouped as "pseudo-stereo" by default)."""
     out: list[DatasetInfo] = []
     pre = (config.get("pretrain") or {}).get("dataset")
     entries = ([(pre, "pretrain")] if isinstance(pre, dict) else []) + \
@@ -28,8 +30,10 @@ def _config_datasets(config: dict) -> list[DatasetInfo]:
         [(d, "benchmark") for d in config.get("benchmarks") or [] if isinstance(d, dict)]
     for d, role in entries:
         if d.get("name"):
-            out.append(DatasetInfo(name=str(d["name"]), label=d.get("label"), role=role,
-                                   meta=dict(d.get("metadata") or {})))
+            meta = dict(d.get("metadata") or {})
+            if d.get("synth"):  # a pseudo-stereo source: its runs get their own table unless grouped otherwise
+                meta.setdefault("group", "pseudo-stereo")
+            out.append(DatasetInfo(name=str(d["name"]), label=d.get("label"), role=role, meta=meta))
     return out
 
 
@@ -108,14 +112,18 @@ def _predictions(store, data: ReportData, evaluations: dict) -> None:
             q = select(StoredPrediction.evaluation_id, StoredPrediction.image, StoredPrediction.path).where(
                 StoredPrediction.evaluation_id.in_(ids[start:start + 500]))
             found += list(s.execute(q))
-        eval_specs = {}
+        eval_specs, run_dirs = {}, {}
         keys = list({evaluations[eid][1].node_key for eid, _, _ in found})
         for start in range(0, len(keys), 500):
-            q = select(Node.key, Node.spec).where(Node.key.in_(keys[start:start + 500]))
-            eval_specs.update(dict(s.execute(q).all()))
+            q = select(Node.key, Node.spec, Node.run_dir).where(Node.key.in_(keys[start:start + 500]))
+            for key, spec, run_dir in s.execute(q):
+                eval_specs[key], run_dirs[key] = spec, run_dir
     for eid, image, path in found:
         row, ev = evaluations[eid]
-        data.predictions.append(Prediction(row=row.name, benchmark=ev.benchmark, image=image, path=Path(path)))
+        path = Path(path)
+        if not path.is_absolute() and run_dirs.get(ev.node_key):  # written relative to the job's run folder
+            path = Path(run_dirs[ev.node_key]) / path
+        data.predictions.append(Prediction(row=row.name, benchmark=ev.benchmark, image=image, path=path))
     _left_images(data, {evaluations[eid][1].benchmark: eval_specs.get(evaluations[eid][1].node_key)
                         for eid, _, _ in found})
 
@@ -163,7 +171,7 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
                               f"(configured: {', '.join(bench)})")
         bench = list(benchmarks)
     rows, evaluations = _rows(store, exp, bench)
-    datasets = _config_datasets(config)
+    datasets = config_datasets(config)
     stats = store.dataset_stats(exp.id)
     for info in datasets:
         info.stats = stats.get(info.name)

@@ -5,6 +5,7 @@ touch the database, so every table can be checked against a small hand-made exam
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ class ResultRow:
         values = [self.value(b) for b in benchmarks]
         if not values or any(v is None for v in values):
             return None
-        return float(sum(values) / len(values))
+        return math.fsum(values) / len(values)
 
 
 @dataclass

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from stereo.errors import StereoError
 
-from orchestrator.report import figures, jsonout, latex, markdown
+from orchestrator.report import jsonout, latex, markdown
 from orchestrator.report.confidence import single_table_bootstrap
 from orchestrator.report.datasets_table import datasets_table
 from orchestrator.report.model import ReportData
@@ -34,8 +34,9 @@ class ReportFiles:
     figures: list[Path] = field(default_factory=list)
 
 
-def check(data: ReportData, fmt: str) -> None:
-    """Refuse a report that would be empty or would show a column with no value at all."""
+def check(data: ReportData, fmt: str, runs: list[str] | None = None) -> None:
+    """Refuse a report that would be empty, would show a column with no value at all, or was asked for
+    qualitative runs that have no stored predictions."""
     if fmt not in FORMATS:
         raise ReportError(f"unknown report format {fmt!r}; choose one of {', '.join(FORMATS)}")
     if not data.rows:
@@ -47,6 +48,11 @@ def check(data: ReportData, fmt: str) -> None:
     if empty:
         raise ReportError(f"experiment {data.experiment!r}: no result on benchmark(s) {', '.join(empty)}; "
                           "evaluate them, or leave them out with --benchmarks")
+    predicted = sorted({p.row for p in data.predictions})
+    unknown = [r for r in runs or [] if r not in predicted]
+    if unknown:
+        raise ReportError(f"no stored predictions for run(s) {', '.join(unknown)} "
+                          f"(runs with predictions: {', '.join(predicted) or 'none'})")
 
 
 def build_tables(data: ReportData, *, ci: bool = False, n_boot: int = 1000, seed: int = 0) -> list[Table]:
@@ -59,7 +65,9 @@ def build_tables(data: ReportData, *, ci: bool = False, n_boot: int = 1000, seed
 
 def build_figures(data: ReportData, out_dir: Path, formats: tuple[str, ...],
                   runs: list[str] | None = None) -> list[tuple[Path, str]]:
-    """(first written path, caption) of every figure the data can draw."""
+    """(path, caption) of every figure file the data can draw (matplotlib is imported here, only when needed)."""
+    from orchestrator.report import figures
+
     out = []
     fig_dir = out_dir / "figures"
     for paths, caption in (
@@ -76,7 +84,7 @@ def build_figures(data: ReportData, out_dir: Path, formats: tuple[str, ...],
 def write_report(data: ReportData, out_dir, fmt: str = "markdown", *, ci: bool = False, n_boot: int = 1000,
                  seed: int = 0, with_figures: bool = True, runs: list[str] | None = None) -> ReportFiles:
     """Render `data` into `out_dir` in `fmt`; returns the paths written (index, tables, figures)."""
-    check(data, fmt)
+    check(data, fmt, runs if with_figures else None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tables = build_tables(data, ci=ci, n_boot=n_boot, seed=seed)

@@ -155,8 +155,10 @@ class StereoDataset:
         files = self.files[index]
         try:
             sample = self.family.decode(files, self.options)
-        except FormatError:
-            raise
+        except FormatError as exc:
+            if self.name == self.family.id or f"dataset {self.name!r}" in exc.detail:
+                raise
+            raise FormatError(exc.path, f"{exc.detail} (dataset {self.name!r}, sample {files.name!r})") from exc
         except (OSError, ValueError) as exc:
             raise FormatError(files.left.parent, f"dataset {self.name!r}, sample {files.name!r}: {exc}") from exc
         sample = check_sample(sample, f"dataset {self.name!r}, sample {files.name!r}")

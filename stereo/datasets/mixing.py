@@ -2,14 +2,15 @@
 
 A `MixedDataset` has the `StereoDataset` interface, so the trainer does not know it holds a mix: global index
 i addresses the concatenation of the children (child k holds indices offsets[k] .. offsets[k+1]-1), `len` is
-the number of distinct samples, and `epoch_order(seed, epoch)` lists the global indices one epoch visits — a
-permutation for `concat`, share-driven draws for `weighted` (whose epoch length is `epoch_size`).
+the number of distinct samples, and `epoch_order(seed, epoch)` lists the `len` global indices one epoch visits
+(the trainer maps position p to epoch_order(seed, p // len)[p % len]): a permutation for `concat`,
+share-driven draws for `weighted`.
 """
 from __future__ import annotations
 
 import bisect
 import hashlib
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -24,8 +25,8 @@ class MixedDataset:
     transform and a plain int key, the seed derives from (mix seed, global index) as `StereoDataset` does.
     """
 
-    def __init__(self, datasets: Sequence, shares: Sequence[float] | None = None, *, name: str | None = None,
-                 epoch_size: int | None = None, transform: Transform | None = None, seed: int = 0):
+    def __init__(self, datasets: Sequence, shares: Sequence[float] | Mapping[str, float] | None = None, *,
+                 name: str | None = None, transform: Transform | None = None, seed: int = 0):
         self.datasets = list(datasets)
         if not self.datasets:
             raise DatasetError(name or "mix", "a mix needs at least one dataset")
@@ -39,9 +40,6 @@ class MixedDataset:
         self.name = name or "+".join(names)
         self.offsets = np.concatenate([[0], np.cumsum([len(d) for d in self.datasets])]).astype(np.int64)
         self.shares = None if shares is None else _normalise_shares(self.name, names, shares)
-        if epoch_size is not None and int(epoch_size) <= 0:
-            raise DatasetError(self.name, f"epoch_size must be positive, got {epoch_size}")
-        self.epoch_size = int(epoch_size) if epoch_size is not None else len(self)
         self.transform = transform
         self.seed = seed
 
@@ -70,17 +68,16 @@ class MixedDataset:
             seed = int.from_bytes(hashlib.blake2b(f"{self.seed}:{index}".encode(), digest_size=8).digest(), "little")
         return child[(local, seed)]
 
-    def with_transform(self, transform: Transform | None, seed: int = 0) -> "MixedDataset":
+    def with_transform(self, transform: Transform | None, seed: int = 0) -> MixedDataset:
         """The same mix with `transform` applied by every child (no rediscovery)."""
         children = [d.with_transform(transform, seed) for d in self.datasets]
-        return MixedDataset(children, self.shares, name=self.name, epoch_size=self.epoch_size,
-                            transform=transform, seed=seed)
+        return MixedDataset(children, self.shares, name=self.name, transform=transform, seed=seed)
 
     def epoch_order(self, seed: int, epoch: int) -> np.ndarray:
         """Global indices visited in one epoch, fixed by (seed, epoch).
 
-        concat: a uniform permutation of all samples. weighted: `epoch_size` draws; source k gets
-        share_k * epoch_size of them, the fractional parts rounded at random so each source's mean count per
+        concat: a uniform permutation of all samples. weighted: len(self) draws; source k gets
+        share_k * len(self) of them, the fractional parts rounded at random so each source's mean count per
         epoch is exactly its expected count; inside a source, samples are drawn without replacement (whole
         permutations repeat when a source is drawn more often than it has samples); then all are shuffled.
         """
@@ -99,13 +96,13 @@ class MixedDataset:
         return order[rng.permutation(len(order))]
 
     def _draw_counts(self, rng: np.random.Generator) -> np.ndarray:
-        expected = np.asarray(self.shares) * self.epoch_size
+        expected = np.asarray(self.shares) * len(self)
         counts = np.floor(expected).astype(np.int64)
         remainder = expected - counts
-        missing = self.epoch_size - int(counts.sum())
+        missing = len(self) - int(counts.sum())
         if missing > 0:
             # Systematic sampling over the remainders: source k gets its extra draw with probability
-            # remainder_k, and the total is exactly epoch_size.
+            # remainder_k, and the total is exactly len(self).
             edges = np.cumsum(remainder)
             edges[-1] = np.inf  # rounding in the cumulative sum must not lose the last pick
             picks = rng.random() + np.arange(missing)
@@ -113,12 +110,12 @@ class MixedDataset:
         return counts
 
     def fingerprint(self) -> str:
-        """Hash of the children's fingerprints in order (and the shares and epoch size when weighted)."""
+        """Hash of the children's fingerprints in order (and the shares when weighted)."""
         h = hashlib.sha256(b"weighted" if self.shares is not None else b"concat")
         for child in self.datasets:
             h.update(f"\0{child.name}\0{child.fingerprint()}".encode())
         if self.shares is not None:
-            h.update(("\0" + ",".join(f"{s:.12g}" for s in self.shares) + f"\0{self.epoch_size}").encode())
+            h.update(("\0" + ",".join(f"{s:.12g}" for s in self.shares)).encode())
         return h.hexdigest()[:16]
 
     # -- mix-specific ----------------------------------------------------------------------------------
@@ -127,10 +124,10 @@ class MixedDataset:
         return {d.name: len(d) for d in self.datasets}
 
     def epoch_counts(self) -> dict[str, float]:
-        """{source name: expected draws per epoch}: its share of `epoch_size` (weighted), its size (concat)."""
+        """{source name: expected draws per epoch}: its share of len(self) (weighted), its size (concat)."""
         if self.shares is None:
             return {k: float(v) for k, v in self.counts().items()}
-        return {d.name: float(s * self.epoch_size) for d, s in zip(self.datasets, self.shares)}
+        return {d.name: float(s * len(self)) for d, s in zip(self.datasets, self.shares)}
 
     @property
     def files(self) -> list[SampleFiles]:
@@ -174,8 +171,9 @@ def concat(datasets: Sequence, *, name: str | None = None) -> MixedDataset:
     return MixedDataset(flat, None, name=name)
 
 
-def weighted(datasets: Sequence, shares: Sequence[float] | Mapping[str, float], *, name: str | None = None,
-             epoch_size: int | None = None) -> MixedDataset:
+def weighted(datasets: Sequence, shares: Sequence[float] | Mapping[str, float], *,
+             name: str | None = None) -> MixedDataset:
     """Each source gets `shares[k]` (normalised to sum 1; a list in dataset order or {name: share}) of the
-    `epoch_size` samples drawn per epoch (default: the total number of samples)."""
-    return MixedDataset(datasets, shares, name=name, epoch_size=epoch_size)
+    samples drawn per epoch; an epoch draws as many samples as the mix holds, so its length matches a
+    concatenation of the same datasets."""
+    return MixedDataset(datasets, shares, name=name)

@@ -110,7 +110,7 @@ class Texture:
     scale: float                       # feature size in pixels
     angle: float
     phase: float
-    lattice: np.ndarray                # G×G×3 random values in [0, 1) for the value noise
+    lattice: np.ndarray                # G×G random values in [0, 1) for the value noise
     detail: float = 0.0
     contrast: float = 1.0
 
@@ -118,10 +118,10 @@ class Texture:
         cos, sin = math.cos(self.angle), math.sin(self.angle)
         along = u * cos + v * sin
         if self.kind == "noise":
-            t = 0.6 * _value_noise(self.lattice, u, v, self.scale) + 0.4 * _value_noise(self.lattice[::-1], u, v,
+            t = 0.6 * _value_noise(self.lattice, u, v, self.scale) + 0.4 * _value_noise(self.lattice.T, u, v,
                                                                                          self.scale / 2.7)
-            mix = np.clip(0.5 + (t.mean(-1, keepdims=True) - 0.5) * 2.0 * self.contrast, 0, 1)
-            rgb = self.colors[0] * (1 - mix) + self.colors[1] * mix + (t - t.mean(-1, keepdims=True)) * 60.0
+            mix = np.clip(0.5 + (t - 0.5) * 2.0 * self.contrast, 0, 1)[..., None]
+            rgb = self.colors[0] * (1 - mix) + self.colors[1] * mix
         else:
             if self.kind == "stripes":
                 mix = 0.5 + 0.5 * np.sin(2 * np.pi * along / self.scale + self.phase)
@@ -136,21 +136,22 @@ class Texture:
             rgb = self.colors[0] * (1 - mix) + self.colors[1] * mix
         if self.detail > 0:
             fine = _value_noise(self.lattice[:, ::-1], u, v, 1.7)
-            rgb = rgb + (fine - 0.5) * (120.0 * self.detail)
+            rgb = rgb + ((fine - 0.5) * (120.0 * self.detail))[..., None]
         return rgb
 
 
 def _value_noise(lattice: np.ndarray, u: np.ndarray, v: np.ndarray, scale: float) -> np.ndarray:
-    """Bilinearly interpolated random lattice (period G·scale pixels), shape (*u.shape, 3) in [0, 1]."""
+    """Bilinearly interpolated random G×G lattice (period G·scale pixels), shape u.shape, values in [0, 1]."""
     g = lattice.shape[0]
+    flat = lattice.reshape(-1)
     x, y = u / scale, v / scale
     x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    i0, j0 = x0.astype(np.int64) % g, y0.astype(np.int64) % g
-    i1, j1 = (i0 + 1) % g, (j0 + 1) % g
-    top = lattice[j0, i0] * (1 - fx) + lattice[j0, i1] * fx
-    bottom = lattice[j1, i0] * (1 - fx) + lattice[j1, i1] * fx
-    return top * (1 - fy) + bottom * fy
+    fx, fy = x - x0, y - y0
+    i0, j0 = x0.astype(np.int64) % g, (y0.astype(np.int64) % g) * g
+    i1, j1 = (i0 + 1) % g, (j0 + g) % (g * g)
+    a, b, c, d = flat[j0 + i0], flat[j0 + i1], flat[j1 + i0], flat[j1 + i1]
+    top = a + (b - a) * fx
+    return top + (c + (d - c) * fx - top) * fy
 
 
 def random_texture(rng: np.random.Generator, weights: Mapping[str, float], scale: float = 6.0,
@@ -170,7 +171,7 @@ def random_texture(rng: np.random.Generator, weights: Mapping[str, float], scale
         colors = rng.uniform(20, 235, (2, 3))
     return Texture(kind=kind, colors=colors, scale=float(scale * rng.uniform(0.6, 1.6)),
                    angle=float(rng.uniform(0, np.pi)), phase=float(rng.uniform(0, 2 * np.pi)),
-                   lattice=rng.random((16, 16, 3)), detail=float(detail), contrast=float(contrast))
+                   lattice=rng.random((16, 16)), detail=float(detail), contrast=float(contrast))
 
 
 # -------------------------------------------------------------------------------------------------- layers
@@ -202,6 +203,13 @@ class Layer:
         if self.shape == "ellipse":
             return (u / self.hw) ** 2 + (v / self.hh) ** 2 < 1.0
         raise SceneError(f"unknown layer shape {self.shape!r}; known: full, rect, ellipse")
+
+    def rows(self, height: int) -> slice:
+        """The image rows the shape can touch (views differ only along x, so this holds for both)."""
+        if self.shape == "full":
+            return slice(0, height)
+        ey = self.hw * abs(math.sin(self.angle)) + self.hh * abs(math.cos(self.angle))
+        return slice(max(0, int(math.floor(self.cy - ey))), max(0, min(height, int(math.ceil(self.cy + ey)) + 1)))
 
     def disparity(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         a, b, c = self.plane
@@ -255,10 +263,12 @@ def _zbuffer(layers: Sequence[Layer], xs: np.ndarray, ys: np.ndarray, right_view
     best_k = np.full(xs.shape, -1, np.int64)
     best_u = np.zeros(xs.shape)
     for k, layer in enumerate(layers):
-        u = layer.source_x(xs, ys) if right_view else xs
-        d = layer.disparity(u, ys)
-        take = layer.inside(u, ys) & (d > best_d)
-        best_d[take], best_k[take], best_u[take] = d[take], k, u[take]
+        rows = layer.rows(xs.shape[0])
+        x, y = xs[rows], ys[rows]
+        u = layer.source_x(x, y) if right_view else x
+        d = layer.disparity(u, y)
+        take = layer.inside(u, y) & (d > best_d[rows])
+        best_d[rows][take], best_k[rows][take], best_u[rows][take] = d[take], k, u[take]
     return best_k, best_d, best_u
 
 
@@ -292,8 +302,9 @@ def render_layers(layers: Sequence[Layer], height: int, width: int, *, rng: np.r
     x_r = xs - d_left
     occluded = (x_r < 0) | (x_r > width - 1)
     for layer in layers:
-        u = layer.source_x(x_r, ys)
-        occluded |= layer.inside(u, ys) & (layer.disparity(u, ys) > d_left + 1e-6)
+        rows = layer.rows(height)
+        u = layer.source_x(x_r[rows], ys[rows])
+        occluded[rows] |= layer.inside(u, ys[rows]) & (layer.disparity(u, ys[rows]) > d_left[rows] + 1e-6)
 
     has_gt = np.array([layer.has_gt for layer in layers])[k_left]
     valid = has_gt if gt_mask is None else has_gt & gt_mask
@@ -368,7 +379,7 @@ def _layout(params: SceneParams, rng: np.random.Generator) -> tuple[list[dict], 
     h, w = params.height, params.width
     outdoor = params.style == "outdoor" or (params.style == "mixed" and rng.random() < 0.5)
     horizon = float(h * rng.uniform(0.25, 0.45)) if outdoor else None
-    specs: list[dict] = [{"shape": "full", "slant": "y" if outdoor else rng.choice(["x", "y", "none"])}]
+    specs: list[dict] = [{"shape": "full", "slant": "y" if outdoor else str(rng.choice(["x", "y"]))}]
     n = int(rng.integers(params.objects[0], params.objects[1] + 1))
     for i in range(n):
         depth_rank = (i + 1) / (n + 1)                       # nearer objects are drawn larger
@@ -422,7 +433,8 @@ def render_scene(params: SceneParams, seed) -> RenderedScene:
     for k, spec in enumerate(specs[1:], start=1):
         probe = Layer(spec["shape"], (0.0, 0.0, 0.0), None, spec["cx"], spec["cy"], spec["hw"], spec["hh"],
                       spec["angle"])
-        owner[probe.inside(xs, ys)] = k
+        rows = probe.rows(h)
+        owner[rows][probe.inside(xs[rows], ys[rows])] = k
     sky = ys < horizon if horizon is not None else np.zeros((h, w), bool)
     sky &= owner == 0
     counts = np.bincount(owner[~sky], minlength=len(specs)).astype(float)
@@ -437,16 +449,15 @@ def render_scene(params: SceneParams, seed) -> RenderedScene:
                             has_gt=False))
     for k, spec in enumerate(specs):
         lo, hi = bounds[k], bounds[k + 1]
-        gap = min(1e-3, (hi - lo) / 4.0)
+        gap = min(1e-3, (hi - lo) / 4.0)                     # disjoint intervals: no two layers tie
         lo, hi = lo + gap, hi - gap
-        box = _bbox(spec, h, w)
-        if spec["shape"] == "full" and horizon is not None:
-            box = (box[0], box[1], horizon, box[3])           # the ground recedes to the horizon
+        if spec["shape"] == "full" and horizon is not None:  # outdoor background: the ground, horizon to bottom
+            shape, box = "rect", (0.0, w - 1.0, horizon, h - 1.0)
+            geometry = {"cx": w / 2.0, "cy": (horizon + 2.0 * h) / 2.0, "hw": 4.0 * w, "hh": (2.0 * h - horizon) / 2.0}
+        else:
+            shape, box = spec["shape"], _bbox(spec, h, w)
+            geometry = {key: spec.get(key, 0.0) for key in ("cx", "cy", "hw", "hh", "angle")}
         plane = _plane_in(lo, min(max(means[k], lo), hi), hi, spec["slant"], box, rng)
-        shape = "rect" if (spec["shape"] == "full" and horizon is not None) else spec["shape"]
-        geometry = ({"cx": w / 2.0, "cy": (horizon + 2.0 * h) / 2.0, "hw": 4.0 * w, "hh": (2.0 * h - horizon) / 2.0}
-                    if shape == "rect" and spec["shape"] == "full" else
-                    {k2: spec.get(k2, 0.0) for k2 in ("cx", "cy", "hw", "hh", "angle")})
         layers.append(Layer(shape, plane, random_texture(rng, params.textures, **tex), **geometry))
     gt_mask = _gt_pattern(params, rng)
     return render_layers(layers, h, w, rng=rng, noise=params.noise, photometric=params.photometric, gt_mask=gt_mask,

@@ -1,7 +1,8 @@
 """Monocular depth sources: precomputed depth files matched to images by name, or a local transformers model.
 
 A depth source is a callable `source(name, image) -> H×W float32` (name = the image's relative stem, image =
-its H×W×3 uint8 pixels at native size). Whether the values are inverse depth (Depth Anything, MiDaS: larger =
+its H×W×3 uint8 pixels) with a `precomputed` flag: precomputed maps belong to the image as stored and are
+resized with it; a model is run on the image after resizing. Whether the values are inverse depth (Depth Anything, MiDaS: larger =
 nearer) or metric depth (larger = farther) is declared by the caller (`depth_kind`), not guessed.
 """
 from __future__ import annotations
@@ -40,6 +41,8 @@ class FolderDepth:
     """Precomputed depth under `depth_dir`, one file per image with the same relative stem
     (`images/a/b.jpg` ↔ `depth/a/b.npy|.png|.pfm`); a missing file or a size mismatch is a FormatError."""
 
+    precomputed = True  # maps belong to the images as stored (resized with them)
+
     def __init__(self, depth_dir, png_scale: float = DEFAULT_PNG_SCALE):
         self.depth_dir = Path(depth_dir)
         self.png_scale = float(png_scale)
@@ -71,6 +74,8 @@ class TransformersDepth:
     (bicubic) to the image size: relative inverse depth for Depth Anything / DPT / MiDaS. Runs on CUDA with
     fp16 autocast when available, else on CPU in fp32. The import is lazy: transformers is an optional extra.
     """
+
+    precomputed = False  # runs on the image at its output size
 
     def __init__(self, model_dir, device: str | None = None):
         self.model_dir = Path(model_dir)

@@ -27,19 +27,31 @@ class FillError(StereoError):
     """Hole filling failed (unknown method, missing background, failing external command)."""
 
 
-def colour_transfer(source: np.ndarray, target: np.ndarray, target_mask: np.ndarray | None = None) -> np.ndarray:
-    """`source` (H×W×3 uint8) with each channel's mean and std moved to those of `target`'s pixels
-    (restricted to `target_mask` when given); returns float32 H×W×3 clipped to [0, 255]."""
-    src = source.reshape(-1, 3).astype(np.float32)
-    tgt = target.reshape(-1, 3) if target_mask is None else target[target_mask]
-    if tgt.size == 0:
-        tgt = target.reshape(-1, 3)
-    tgt = tgt.astype(np.float32)
-    src_mean, src_std = src.mean(0), src.std(0)
-    tgt_mean, tgt_std = tgt.mean(0), tgt.std(0)
+_STATS_PIXELS = 20000
+
+
+def _channel_stats(image: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std of an image's pixels (those in `mask` when given). At most ~20k pixels,
+    evenly strided, are used: the statistics of a whole image to well under 1 %, at a fraction of the cost."""
+    flat = image.reshape(-1, 3)
+    index = np.flatnonzero(mask) if mask is not None and mask.any() else None
+    count = len(flat) if index is None else len(index)
+    step = max(1, count // _STATS_PIXELS)
+    sample = (flat[::step] if index is None else flat[index[::step]]).astype(np.float32)
+    return sample.mean(0), sample.std(0)
+
+
+def colour_transfer(source: np.ndarray, target: np.ndarray, target_mask: np.ndarray | None = None,
+                    where: np.ndarray | None = None) -> np.ndarray:
+    """`source` (H×W×3 uint8) pixels with each channel's mean and std moved to those of `target`'s pixels
+    (restricted to `target_mask` when given); float32 clipped to [0, 255]. Returns H×W×3, or, with a `where`
+    mask, only the transferred pixels `source[where]` (N×3)."""
+    src_mean, src_std = _channel_stats(source)
+    tgt_mean, tgt_std = _channel_stats(target, target_mask)
     gain = tgt_std / np.maximum(src_std, 1e-6)
-    out = (src - src_mean) * gain + tgt_mean
-    return np.clip(out, 0, 255).reshape(source.shape)
+    pixels = source.reshape(-1, 3) if where is None else source[where]
+    out = np.clip((pixels.astype(np.float32) - src_mean) * gain + tgt_mean, 0, 255)
+    return out.reshape(source.shape) if where is None else out
 
 
 def fill_random(image: np.ndarray, holes: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -48,8 +60,7 @@ def fill_random(image: np.ndarray, holes: np.ndarray, background: np.ndarray) ->
         background = cv2.resize(background, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_LINEAR)
     out = image.copy()
     if holes.any():
-        matched = colour_transfer(background, image, ~holes)
-        out[holes] = (matched[holes] + 0.5).astype(np.uint8)
+        out[holes] = (colour_transfer(background, image, ~holes, where=holes) + 0.5).astype(np.uint8)
     return out
 
 

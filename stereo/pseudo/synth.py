@@ -10,6 +10,7 @@ choice of an image (its scale s, its background for `random` fill) comes from a 
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 import multiprocessing
@@ -122,7 +123,8 @@ def output_size(width: int, height: int, target: tuple[int, int] | None) -> tupl
         if width >= SMALL_BELOW[0] and height >= SMALL_BELOW[1]:
             return (width, height), False
         scale = max(RESIZE_TO_AT_LEAST[0] / width, RESIZE_TO_AT_LEAST[1] / height)
-        return (max(RESIZE_TO_AT_LEAST[0], round(width * scale)), max(RESIZE_TO_AT_LEAST[1], round(height * scale))), False
+        min_w, min_h = RESIZE_TO_AT_LEAST
+        return (max(min_w, round(width * scale)), max(min_h, round(height * scale))), False
     tw, th = target
     if (width, height) == (tw, th):
         return (width, height), False
@@ -130,19 +132,17 @@ def output_size(width: int, height: int, target: tuple[int, int] | None) -> tupl
     return (max(tw, math.ceil(width * scale - 1e-9)), max(th, math.ceil(height * scale - 1e-9))), True
 
 
-def _resize(image: np.ndarray, depth: np.ndarray, size: tuple[int, int], crop_to: tuple[int, int] | None
-            ) -> tuple[np.ndarray, np.ndarray]:
-    h, w = image.shape[:2]
+def _resize(array: np.ndarray, size: tuple[int, int], crop_to: tuple[int, int] | None, image: bool) -> np.ndarray:
+    """Scale to `size` (area filter when shrinking an image, else bilinear), then centre-crop to `crop_to`."""
+    h, w = array.shape[:2]
     if (w, h) != size:
-        shrink = size[0] < w
-        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        depth = cv2.resize(depth, size, interpolation=cv2.INTER_LINEAR)
+        shrink = image and size[0] < w
+        array = cv2.resize(array, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
     if crop_to is not None:
         x0 = (size[0] - crop_to[0]) // 2
         y0 = (size[1] - crop_to[1]) // 2
-        image = np.ascontiguousarray(image[y0:y0 + crop_to[1], x0:x0 + crop_to[0]])
-        depth = np.ascontiguousarray(depth[y0:y0 + crop_to[1], x0:x0 + crop_to[0]])
-    return image, depth
+        array = np.ascontiguousarray(array[y0:y0 + crop_to[1], x0:x0 + crop_to[0]])
+    return array
 
 
 @dataclass
@@ -203,13 +203,20 @@ def synth_one(name: str) -> tuple[str, dict]:
     i = ctx.index[name]
     path = ctx.images[i][1]
     image = read_image(path)
-    depth = ctx.source()(name, image)
+    source = ctx.source()
+    # precomputed depth belongs to the image as stored; a model sees the image at its output size, as the
+    # paper resized small images before depth estimation
+    depth = source(name, image) if source.precomputed else None
     h, w = image.shape[:2]
     target = (p.width, p.height) if p.width is not None else None
     size, crop = output_size(w, h, target)
     resized = size != (w, h) or crop
     if resized:
-        image, depth = _resize(image, depth, size, target if crop else None)
+        image = _resize(image, size, target if crop else None, image=True)
+        if depth is not None:
+            depth = _resize(depth, size, target if crop else None, image=False)
+    if depth is None:
+        depth = source(name, image)
     seed = image_seed(p.seed, name)
     disp_rng, fill_rng = (np.random.default_rng([seed, k]) for k in (0, 1))
     disp, s = depth_to_disparity(depth, p.depth_kind, disp_rng, ScaleRule(p.scale_range, p.wide_prob, p.wide_range))
@@ -231,6 +238,14 @@ def synth_one(name: str) -> tuple[str, dict]:
               "input_size": [w, h], "size": [image.shape[1], image.shape[0]], "resized": bool(resized),
               "hole_fraction": round(float(holes.mean()), 6), "background": background_name}
     return name, record
+
+
+def _pool_task(name: str) -> tuple[str, dict]:
+    """`synth_one` in a pool worker: user errors travel back as SynthError (FormatError does not unpickle)."""
+    try:
+        return synth_one(name)
+    except StereoError as exc:
+        raise SynthError(str(exc)) from None
 
 
 def _load_manifest(out_dir: Path, params: SynthParams) -> dict:
@@ -293,8 +308,8 @@ def synthesize(images_dir, depth_dir, out_dir, depth_kind: str = "inverse", fill
     """
     params = SynthParams(depth_kind=depth_kind, depth_scale=float(depth_scale),
                          depth_model=str(depth_model) if depth_model else None, fill=fill,
-                         fill_command=tuple(fill_command) if fill_command and fill == "command" else None, seed=int(seed),
-                         width=width, height=height, scale_range=tuple(map(float, scale_range)),
+                         fill_command=tuple(fill_command) if fill_command and fill == "command" else None,
+                         seed=int(seed), width=width, height=height, scale_range=tuple(map(float, scale_range)),
                          wide_prob=float(wide_prob), wide_range=tuple(map(float, wide_range)),
                          sharpen_threshold=float(sharpen_threshold), depth_tolerance=float(depth_tolerance),
                          png_compression=int(png_compression))
@@ -327,6 +342,25 @@ def synthesize(images_dir, depth_dir, out_dir, depth_kind: str = "inverse", fill
     return manifest
 
 
+# the keyword arguments a `synth:` block of experiments.yaml may give (everything but out_dir and progress)
+SYNTH_KEYS = tuple(k for k in inspect.signature(synthesize).parameters if k not in ("out_dir", "progress"))
+# of those, the ones that do not change the output
+NON_RESULT_KEYS = ("workers",)
+
+
+def collection_fingerprint(images_dir, depth_dir=None) -> str:
+    """Hash of the input collection (image names and sizes, depth file names and sizes): with the result-deciding
+    synth options, what a plan node's key needs so that changed inputs re-synthesise."""
+    h = hashlib.sha256()
+    for name, path in list_images(images_dir):
+        h.update(f"i\0{name}\0{path.suffix}\0{path.stat().st_size}\0".encode())
+    if depth_dir is not None and Path(depth_dir).is_dir():
+        root = Path(depth_dir)
+        for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
+            h.update(f"d\0{path.relative_to(root).as_posix()}\0{path.stat().st_size}\0".encode())
+    return h.hexdigest()[:16]
+
+
 def _run(ctx: _Context, todo: list[str], workers: int, progress) -> Iterable[tuple[str, dict]]:
     wrap = (lambda it: progress(it, total=len(todo), desc="synth")) if progress else (lambda it: it)
     if workers <= 1 or len(todo) <= 1:
@@ -336,7 +370,8 @@ def _run(ctx: _Context, todo: list[str], workers: int, progress) -> Iterable[tup
     with multiprocessing.get_context().Pool(min(workers, len(todo)), initializer=_init_worker,
                                             initargs=(ctx, True)) as pool:
         chunk = max(1, min(8, len(todo) // (4 * workers)))
-        yield from wrap(pool.imap_unordered(synth_one, todo, chunksize=chunk))
+        yield from wrap(pool.imap_unordered(_pool_task, todo, chunksize=chunk))
 
 
-__all__ = ["synthesize", "synth_one", "output_size", "list_images", "image_seed", "SynthParams", "SynthError"]
+__all__ = ["synthesize", "synth_one", "output_size", "list_images", "image_seed", "collection_fingerprint",
+           "SynthParams", "SynthError", "SYNTH_KEYS", "NON_RESULT_KEYS"]

@@ -87,8 +87,10 @@ def make_sample(left: np.ndarray, right: np.ndarray, disp: np.ndarray, valid: np
                 nocc: np.ndarray, name: str) -> Sample:
     """The contract: float32 disparity that is 0 wherever GT is invalid; nocc ⊆ valid."""
     valid = np.ascontiguousarray(valid, dtype=bool)
-    disp = np.where(valid, disp, 0).astype(np.float32, copy=False)
-    nocc = np.ascontiguousarray(nocc, dtype=bool) & valid
+    disp = np.array(disp, dtype=np.float32, copy=not (disp.dtype == np.float32 and disp.flags.writeable
+                                                      and disp.flags.c_contiguous))
+    np.copyto(disp, 0, where=~valid)
+    nocc = valid.copy() if nocc is valid else np.ascontiguousarray(nocc, dtype=bool) & valid
     return {"left": left, "right": right, "disp": disp, "valid": valid, "nocc": nocc, "name": name}
 
 

@@ -43,9 +43,11 @@ class Decoder:
     def __call__(self, path: Path, scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         disp, valid = self.read(Path(path))
         divisor = scale if scale is not None else (self.scale or 1.0)
+        disp = disp.astype(np.float32, copy=False)
         if divisor != 1.0:
-            disp = disp / np.float32(divisor)
-        return disp.astype(np.float32, copy=False), valid
+            own = disp.flags.writeable and disp.base is None  # a fresh array: divide in place
+            disp = np.divide(disp, np.float32(divisor), out=disp if own else None)
+        return disp, valid
 
 
 DECODERS: dict[str, Decoder] = {

@@ -3,9 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from stereo.datasets import register_family
 from stereo.datasets.base import DatasetOptions, SampleFiles
-from stereo.datasets.families.common import GroundTruth, NativeFamily, nocc_from_mask, optional, sub_root, valid_positive
+from stereo.datasets.families.common import GroundTruth, NativeFamily, nocc_from_mask, optional, sub_root
 from stereo.errors import DatasetError
 from stereo.io import read_pfm
 
@@ -14,9 +16,11 @@ MIDDEVAL3_SCENES = ("Adirondack", "ArtL", "Jadeplant", "Motorcycle", "Motorcycle
 
 
 def pfm_with_mask(files: SampleFiles, max_disp: float | None = None) -> GroundTruth:
-    """PFM GT (non-finite = no GT) with an optional `mask0nocc.png` (255 = non-occluded)."""
+    """PFM GT (GT exists where finite) with an optional `mask0nocc.png` (255 = non-occluded)."""
     disp = read_pfm(files.disp)
-    valid = valid_positive(disp, max_disp)
+    valid = np.isfinite(disp)
+    if max_disp is not None:
+        valid &= np.abs(np.where(valid, disp, 0)) < max_disp
     return disp, valid, nocc_from_mask(files.extra.get("mask"), valid)
 
 

@@ -1,0 +1,136 @@
+"""`orchestrate demo`: the whole experiment on procedural stand-in datasets, on a laptop, in minutes.
+
+It renders the demo corpus (a SceneFlow stand-in, 11 training stand-ins whose disparity statistics follow the
+paper's dataset table, 4 benchmark stand-ins), writes RESULTS/demo.yaml (a small built-in network, short
+schedules), then runs `rank`, `mix --up-to 11` and `report` on it. Everything stays under RESULTS, so
+`orchestrate --results RESULTS status|export|report` read it afterwards without further options.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import yaml
+
+from orchestrator.cli.common import emit_json, progress
+
+BANNER = ("NOTE: the demo trains and evaluates on procedural STAND-INS rendered on this machine, not on the real "
+          "datasets: its numbers say nothing about SceneFlow, KITTI, Middlebury or ETH3D.")
+
+# (pretrain, finetune, mix) iterations, batch, crop: quick ≈ a minute for tests, full < 10 min on 2 CPU cores
+SCALES = {"quick": {"iters": (12, 4, 6), "batch": 2, "crop": [64, 128], "model": "lightstereo-s"},
+          "full": {"iters": (400, 60, 100), "batch": 2, "crop": [96, 192], "model": "lightstereo-s"}}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "demo", help="the whole experiment on built-in stand-in datasets (no data needed)",
+        description="Render the demo corpus (procedural stand-ins for SceneFlow, the 11 training sets and the 4 "
+                    "benchmarks), write RESULTS/demo.yaml, then run rank, mix --up-to 11 and report. Under 10 "
+                    "minutes on 2 CPU cores; --quick runs the same graph at a scale that takes about a minute. "
+                    "The numbers are about the stand-ins, not the real datasets.")
+    p.add_argument("--quick", action="store_true", help="tiny scale (about a minute; for tests)")
+    p.add_argument("--up-to", dest="up_to", type=int, default=11, metavar="K", help="largest mix (default 11)")
+    p.add_argument("--no-report", action="store_true", help="skip `report` at the end")
+    p.add_argument("--retry-failed", action="store_true", help="run failed nodes again")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--json", action="store_true", help="print the outcome as one JSON object on stdout")
+    p.set_defaults(func=run)
+
+
+def demo_config(corpus: dict, quick: bool, slots: int) -> dict:
+    """The demo's experiment configuration as plain data (written to RESULTS/demo.yaml)."""
+    scale = SCALES["quick" if quick else "full"]
+    pre, fine, mix = scale["iters"]
+
+    def schedule(iters: int, every: int) -> dict:
+        return {"iters": iters, "batch_size": scale["batch"], "crop": list(scale["crop"]), "lr": 1e-3,
+                "checkpoint_every": every, "args": {"workers": 0, "log_every": max(1, iters // 20)}}
+
+    def dataset(spec: dict, benchmark: bool = False) -> dict:
+        out = {k: spec[k] for k in ("name", "label", "format", "root") if k in spec}
+        out["options"] = dict(spec.get("options") or {})
+        out["metadata"] = dict(spec.get("metadata") or {})
+        if benchmark:
+            out["benchmark"] = spec["benchmark"]
+            if spec.get("metric"):
+                out["metric"] = spec["metric"]
+        return out
+
+    return {
+        "experiment": "stereo-anything-demo" + ("-quick" if quick else ""),
+        "description": "Demo on procedural stand-ins (NOT the real datasets).",
+        "seed": 0,
+        "protocol": "stereo-anything",
+        "model": {"name": scale["model"], "args": {}},
+        "pretrain": {"label": "SF", "dataset": dataset(corpus["pretrain"])},
+        "train": [dataset(s) for s in corpus["train"]],
+        "benchmarks": [dataset(s, benchmark=True) for s in corpus["benchmarks"]],
+        "schedule": {"pretrain": schedule(pre, max(1, pre // 4)), "finetune": schedule(fine, max(1, fine // 2)),
+                     "mix": schedule(mix, max(1, mix // 2))},
+        "evaluation": {"save_predictions": True},
+        "executor": {"kind": "local", "gpus": 0, "slots": slots, "threads": 1, "lease_seconds": 30},
+        "results": ".",
+    }
+
+
+def _store_stats(config, store, experiment_id: int, quiet: bool) -> None:
+    """Dataset statistics for the report's datasets table (measured columns), when the stats module is there."""
+    try:
+        from stereo.datasets.stats import compute_stats
+    except ImportError:
+        return
+    known = store.dataset_stats(experiment_id)
+    for ds in config.all_datasets():
+        data = ds.build()
+        fingerprint = data.fingerprint()
+        if ds.name in known and known[ds.name].get("_fingerprint") == fingerprint:
+            continue
+        stats = dict(compute_stats(data, workers=1), _fingerprint=fingerprint)
+        store.set_dataset_stats(experiment_id, ds.name, stats, fingerprint)
+        if not quiet:
+            print(f"stats   {ds.name}", file=sys.stderr)
+
+
+def run(args) -> int:
+    from orchestrator.cli.mix import run_mix
+    from orchestrator.config import load_config_from_args
+    from orchestrator.demo_corpus import build_demo_corpus
+    from orchestrator.scheduler import open_store, register_experiment
+    results = Path(args.results or "results")
+    results.mkdir(parents=True, exist_ok=True)
+    if not args.quiet:
+        print(BANNER, file=sys.stderr)
+    bar = None if args.quiet else (lambda it=None, total=None, desc="": progress(it, total=total, desc=desc))
+    corpus = build_demo_corpus(results / "demo-data", quick=args.quick, progress=bar)
+    slots = max(1, min(4, os.cpu_count() or 1))
+    config_path = results / "demo.yaml"
+    text = yaml.safe_dump(demo_config(corpus, args.quick, slots), sort_keys=False, allow_unicode=True)
+    if not config_path.is_file() or config_path.read_text() != text:
+        config_path.write_text("# written by `orchestrate demo`: procedural stand-ins, NOT the real datasets\n" + text)
+    ns = argparse.Namespace(**{**vars(args), "config": str(config_path), "results": str(results)})
+    config = load_config_from_args(ns)
+    store = open_store(config)
+    try:
+        experiment_id = register_experiment(store, config)
+        _store_stats(config, store, experiment_id, args.quiet)
+        mix_args = argparse.Namespace(up_to=min(args.up_to, len(config.train)), use_imported_ranking=False,
+                                      retry_failed=args.retry_failed, rerun=[], quiet=args.quiet)
+        code, outcome = run_mix(config, store, experiment_id, mix_args)
+    finally:
+        store.close()
+    report_code = 0
+    if not args.no_report:
+        from orchestrator.cli import main as cli_main
+        global_args = ["--results", str(results), "--config", str(config_path)]
+        if getattr(args, "store", None):
+            global_args += ["--store", args.store]
+        report_code = cli_main(global_args + ["report"])
+    if args.json:
+        emit_json({"experiment": config.name, "exit": code, "config": str(config_path), "store": config.store,
+                   "ranking": outcome["ranking"], "mixes": outcome["mixes"], "report_exit": report_code})
+    elif not args.quiet:
+        print(BANNER, file=sys.stderr)
+    return code or (1 if report_code else 0)

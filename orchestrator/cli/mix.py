@@ -1,0 +1,104 @@
+"""`orchestrate mix --up-to K`: MIX_1..MIX_K, the cumulative mixes of the top-ranked datasets, each fine-tuned
+from the pretrained model and evaluated zero-shot. The ranking comes from the store (`rank` runs first when
+none is stored) and is stored with every mix, so MIX_k keeps its meaning when datasets are added later."""
+from __future__ import annotations
+
+import sys
+
+from stereo.errors import StereoError
+
+from orchestrator.cli.common import emit_json
+from orchestrator.cli.rank import add_run_arguments, model_metrics, plan_rank, run_rank
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "mix", help="train the cumulative mixes MIX_1..MIX_K of the ranked datasets",
+        description="Fine-tune one model per MIX_k (the k best datasets of the stored ranking, concatenated) for "
+                    "k = 1..K and evaluate each on every benchmark. Runs `rank` first when no ranking is stored. "
+                    "Exit 0: all done; 1: some node failed; 2: bad input (e.g. K larger than the number of "
+                    "ranked datasets).")
+    p.add_argument("--up-to", dest="up_to", type=int, required=True, metavar="K",
+                   help="largest mix size (MIX_1..MIX_K are trained)")
+    p.add_argument("--use-imported-ranking", action="store_true",
+                   help="rank from imported single-dataset rows (`orchestrate import`) instead of measured runs, "
+                        "e.g. to replay the paper's published ranking with your own model")
+    add_run_arguments(p)
+    p.set_defaults(func=run)
+
+
+def resolve_ranking(config, store, experiment_id: int, args) -> tuple[int, dict]:
+    """(exit code of any rank run, ranking {"ranking_id", "entries", "failures"}) the mixes are built from."""
+    from orchestrator.ranking import imported_candidates, rank
+    benchmarks = [b.benchmark for b in config.benchmarks]
+    if args.use_imported_ranking:
+        entries, failures = rank(imported_candidates(store, config), benchmarks)
+        if not entries:
+            raise StereoError("--use-imported-ranking: the store holds no imported single-dataset rows with a value "
+                              "on every benchmark for the configured training datasets (see `orchestrate import`)")
+        ranking_id = store.add_ranking(experiment_id, entries, failures, source="imported")
+        return 0, {"ranking_id": ranking_id, "entries": entries, "failures": failures}
+    stored = store.ranking(experiment_id, source="measured")
+    if stored is not None and stored.entries and not (args.retry_failed and stored.failures):
+        return 0, {"ranking_id": stored.id, "entries": stored.entries, "failures": stored.failures}
+    if not args.quiet:
+        print("mix: no ranking stored yet; running `rank` first", file=sys.stderr)
+    return run_rank(config, store, experiment_id, args)
+
+
+def run_mix(config, store, experiment_id: int, args) -> tuple[int, dict]:
+    from orchestrator.plan import Planner
+    from orchestrator.ranking import mean_of
+    from orchestrator.scheduler import execute, summarize
+    if args.up_to > len(config.train):
+        raise StereoError(f"--up-to {args.up_to} is larger than the number of training datasets "
+                          f"({len(config.train)})")
+    rank_code, ranking = resolve_ranking(config, store, experiment_id, args)
+    order = [e["dataset"] for e in ranking["entries"]]
+    if args.up_to > len(order):
+        failed = ", ".join(f"{f['dataset']} ({f['reason']})" for f in ranking["failures"]) or "none"
+        raise StereoError(f"--up-to {args.up_to} is larger than the number of ranked datasets ({len(order)}); "
+                          f"not ranked: {failed}")
+    planner = Planner(config)
+    plan, mixes = planner.mix_plan(order, args.up_to, ranking["ranking_id"])
+    report = execute(config, store, plan, experiment_id, retry_failed=args.retry_failed, rerun=args.rerun,
+                     display=not args.quiet)
+    if not args.quiet:
+        summarize(report, plan)
+    benchmarks = [b.benchmark for b in config.benchmarks]
+    rows = []
+    for node in mixes:
+        metrics = model_metrics(store, node.key)
+        rows.append({"k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics,
+                     "mean": mean_of(metrics, benchmarks)})
+    return max(rank_code, report.exit_code), {"ranking_id": ranking["ranking_id"], "ranking": ranking["entries"],
+                                              "mixes": rows}
+
+
+def run(args) -> int:
+    from orchestrator.config import load_config_from_args
+    from orchestrator.scheduler import open_store, register_experiment
+    config = load_config_from_args(args)
+    if args.up_to > len(config.train) or args.up_to < 1:
+        raise StereoError(f"--up-to must be between 1 and the number of training datasets ({len(config.train)}), "
+                          f"got {args.up_to}")
+    if not args.use_imported_ranking:
+        plan_rank(config)  # validates the configuration and the data before anything is started
+    store = open_store(config)
+    try:
+        experiment_id = register_experiment(store, config)
+        code, outcome = run_mix(config, store, experiment_id, args)
+    finally:
+        store.close()
+    if args.json:
+        emit_json({"experiment": config.name, "exit": code, **outcome})
+    else:
+        labels = {b.benchmark: b.label for b in config.benchmarks}
+        benchmarks = [b.benchmark for b in config.benchmarks]
+        print(f"{'mix':<8}" + "".join(f"{labels[b]:>9}" for b in benchmarks) + f"{'mean':>9}  datasets")
+        for r in outcome["mixes"]:
+            vals = "".join(f"{r['metrics'][b]:9.2f}" if r["metrics"].get(b) is not None else f"{'-':>9}"
+                           for b in benchmarks)
+            mean = f"{r['mean']:9.2f}" if r["mean"] is not None else f"{'-':>9}"
+            print(f"MIX {r['k']:<4}{vals}{mean}  {'+'.join(r['datasets'])}")
+    return code

@@ -1,0 +1,96 @@
+"""`orchestrate report`: the paper's tables and figures from the store, in LaTeX, Markdown or JSON."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from orchestrator.cli.common import emit_json
+
+EPILOG = """\
+Tables (one file each, plus an index that holds them all): datasets summary, single-dataset cross-domain
+evaluation (baseline first, rows by rank, green/red against the baseline, best bold, second underlined,
+imported rows marked *), MIX 1..K, comparison with other methods, strategy per model (when the store holds
+runs of several models), and generic tables of grouped runs. Figures: disparity histograms, MIX_k error
+against k, qualitative predictions (PNG; PDF as well for LaTeX).
+
+Markdown has no colours: a value lower than the baseline carries ▾ (green in the LaTeX), otherwise ▴ (red).
+The LaTeX index compiles standalone: cd OUT && pdflatex report.tex
+
+Examples:
+  orchestrate report --format latex
+  orchestrate --results demo-results report --format markdown --out demo-results/reports
+  orchestrate report --ci --boot 2000          # bootstrap intervals of the ranking
+"""
+
+
+def store_from_args(args, *, create: bool):
+    """(store, experiment name, results folder) the global options name. The store is --store URL, else the
+    configuration's, else RESULTS/experiments.db; the experiment is the configuration's (None when --store is
+    given without --config, or without a configuration file), so a report needs no configuration when only a
+    store is at hand."""
+    from orchestrator.config import config_path_from_args, load_config_from_args
+    from orchestrator.store import Store
+
+    url, experiment = getattr(args, "store", None), None
+    results = Path(getattr(args, "results", None) or "results")
+    if (getattr(args, "config", None) or not url) and config_path_from_args(args).exists():
+        config = load_config_from_args(args)
+        url, experiment, results = url or config.store, config.name, config.results_dir
+    if not url:
+        url = f"sqlite:///{(results / 'experiments.db').resolve()}"
+    return Store(url, create=create), experiment, results
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report", help="tables and figures of an experiment from the store (LaTeX, Markdown, JSON)",
+        description="Render the experiment's tables and figures from the result store only (it never trains "
+                    "or evaluates). Numbers are rounded once, here, to two decimals; missing results show as –.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--format", default="markdown", metavar="FORMAT",
+                   help="latex, markdown or json (default markdown)")
+    p.add_argument("--out", default=None, help="output folder (default RESULTS/reports/)")
+    p.add_argument("--experiment", default=None,
+                   help="experiment name (default: the configuration's, else the most recent in the store)")
+    p.add_argument("--benchmarks", default=None, metavar="B1,B2",
+                   help="only these benchmark ids, in this order (default: the experiment's)")
+    p.add_argument("--ci", action="store_true",
+                   help="bootstrap 95%% intervals of the means from the per-image metrics, each rank's "
+                        "probability, and a flag (≈) on ranks the data cannot separate from the next")
+    p.add_argument("--boot", type=int, default=1000, help="bootstrap resamples for --ci (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    p.add_argument("--runs", default=None, metavar="ROW1,ROW2",
+                   help="rows shown in the qualitative figure (default: baseline, best single, best mix)")
+    p.add_argument("--no-figures", action="store_true", help="tables only")
+    p.add_argument("--json", action="store_true", help="print one JSON object listing the files written")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from orchestrator.report.load import load_report_data
+    from orchestrator.report.render import FORMATS, ReportError, write_report
+
+    if args.format not in FORMATS:
+        raise ReportError(f"unknown report format {args.format!r}; choose one of {', '.join(FORMATS)}")
+    if args.boot < 10:
+        raise ReportError(f"--boot {args.boot}: at least 10 resamples are needed")
+    store, configured, results = store_from_args(args, create=False)
+    try:
+        benchmarks = [b.strip() for b in args.benchmarks.split(",") if b.strip()] if args.benchmarks else None
+        experiment = args.experiment or (configured if configured and store.experiment(configured) else None)
+        data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=args.ci,
+                                predictions=not args.no_figures)
+    finally:
+        store.close()
+    out = Path(args.out) if args.out else results / "reports"
+    runs = [r.strip() for r in args.runs.split(",") if r.strip()] if args.runs else None
+    files = write_report(data, out, args.format, ci=args.ci, n_boot=args.boot, seed=args.seed,
+                         with_figures=not args.no_figures, runs=runs)
+    if args.json:
+        emit_json({"experiment": data.experiment, "format": args.format, "index": str(files.index),
+                   "tables": [str(p) for p in files.tables], "figures": [str(p) for p in files.figures]})
+    else:
+        print(f"report of {data.experiment!r}: {len(files.tables)} tables, {len(files.figures)} figure files "
+              f"in {out} (index {files.index.name})", file=sys.stderr)
+    return 0
