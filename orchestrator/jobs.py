@@ -208,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = Path(argv[0]).resolve()
     _die_with_parent()
     rank0 = int(os.environ.get("RANK", "0")) == 0
-    lock = _lock(run_dir) if int(os.environ.get("LOCAL_RANK", "0")) == 0 else None
+    # global rank 0 only: one lock per node of a multi-node job would block on the shared run folder forever
+    lock = _lock(run_dir) if rank0 else None
     task = json.loads((run_dir / TASK_FILE).read_text())
     if rank0:
         _record_attempt(run_dir)

@@ -6,6 +6,7 @@ trainer and the evaluator: models always receive ImageNet-normalised B×3×H×W 
 """
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import cv2
@@ -58,6 +59,8 @@ def collate(samples: Sequence[dict]) -> dict:
 IMAGE_KEYS = ("left", "right")
 # ITU-R 601 luma, the grey that torchvision's contrast and saturation blend towards.
 GREY_WEIGHTS = np.array([0.2989, 0.587, 0.114])
+_GREY_ROWS = np.concatenate([np.tile(GREY_WEIGHTS, (3, 1)), np.zeros((3, 1))], axis=1)  # 3×4: grey(x) per channel
+_EYE34 = np.eye(3, 4)
 
 
 class Compose:
@@ -203,23 +206,22 @@ def apply_jitter(images: list[np.ndarray], params: dict) -> list[np.ndarray]:
 
 def _step_matrix(op: int, params: dict, images: list[np.ndarray]) -> np.ndarray:
     """The 3×4 affine map of a brightness (0), contrast (1) or saturation (2) step."""
-    m = np.zeros((3, 4))
     if op == 0:
-        m[:, :3] = np.eye(3) * params["brightness"]
-    elif op == 1:
+        b = params["brightness"]
+        return np.array([[b, 0, 0, 0], [0, b, 0, 0], [0, 0, b, 0]], np.float32)
+    if op == 1:
         c = params["contrast"]
         npix = sum(img.shape[0] * img.shape[1] for img in images)
-        grey = sum(float(GREY_WEIGHTS @ np.array(cv2.mean(img)[:3])) * img.shape[0] * img.shape[1]
-                   for img in images) / npix
-        m[:, :3] = np.eye(3) * c
-        m[:, 3] = (1.0 - c) * grey
-    else:
-        s = params["saturation"]
-        m[:, :3] = np.eye(3) * s + (1.0 - s) * np.tile(GREY_WEIGHTS, (3, 1))
+        grey = sum(float(GREY_WEIGHTS @ cv2.mean(img)[:3]) * img.shape[0] * img.shape[1] for img in images) / npix
+        off = (1.0 - c) * grey
+        return np.array([[c, 0, 0, off], [0, c, 0, off], [0, 0, c, off]], np.float32)
+    s = params["saturation"]
+    m = _GREY_ROWS * (1.0 - s)
+    m[:, :3] += _EYE34[:, :3] * s
     return m.astype(np.float32)
 
 
-def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, rows: int = 32) -> np.ndarray:
+def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, rows: int = 48) -> np.ndarray:
     """Rotate the hue of a uint8 RGB image through float HSV (H in degrees: no quantisation) into `dst`
     (a new array if None; may be `img` itself).
 
@@ -228,8 +230,7 @@ def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, r
     h, w = img.shape[:2]
     dst = np.empty_like(img, order="C") if dst is None else dst
     shift = (float(degrees), 0.0, 0.0, 0.0)
-    rgb = np.empty((min(rows, h), w, 3), np.float32)
-    hsv = np.empty_like(rgb)
+    rgb, hsv = _band_buffers(min(rows, h), w)
     for y in range(0, h, rows):
         band = img[y:y + rows]
         f, g = rgb[:band.shape[0]], hsv[:band.shape[0]]
@@ -239,6 +240,18 @@ def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, r
         cv2.cvtColor(g, cv2.COLOR_HSV2RGB, dst=f)
         cv2.convertScaleAbs(f, dst=dst[y:y + rows])  # rounds and saturates to uint8
     return dst
+
+
+_scratch = threading.local()
+
+
+def _band_buffers(rows: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two float32 rows×w×3 scratch bands, kept per thread: fresh 250 KB arrays for every image would each
+    cost page faults (glibc maps allocations that large anew)."""
+    bufs = getattr(_scratch, "bands", None)
+    if bufs is None or bufs[0].shape != (rows, w, 3):
+        bufs = _scratch.bands = (np.empty((rows, w, 3), np.float32), np.empty((rows, w, 3), np.float32))
+    return bufs
 
 
 class RandomErase:

@@ -184,3 +184,10 @@ def test_fingerprint_follows_children_order_and_weights(three, tmp_path):
     (tmp_path / "b" / "000.bin").write_bytes(b"\x01\x02")  # a child's data changes
     b2 = StereoDataset(b.family, b.root, b.family.discover(b.root, DatasetOptions()), DatasetOptions(), name="b")
     assert concat([a, b2, c]).fingerprint() != base
+
+
+def test_fingerprint_ignores_dataset_names(three):
+    a, b, c = three
+    renamed = StereoDataset(b.family, b.root, b.files, b.options, name="b-renamed")
+    assert concat([a, renamed, c]).fingerprint() == concat([a, b, c]).fingerprint()
+    assert concat([a, renamed, c]).counts() == {"a": 3, "b-renamed": 10, "c": 50}

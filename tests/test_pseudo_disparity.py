@@ -128,8 +128,12 @@ def test_folder_depth_matches_by_name_and_rejects_missing_or_mis_sized_maps(tmp_
 
 
 def test_transformers_depth_runs_a_local_random_weight_model(tmp_path):
-    transformers = pytest.importorskip("transformers")
+    import importlib.util
+
+    from conftest import require
+    require(importlib.util.find_spec("transformers") is not None, "transformers (the `hf` extra)")
     import torch
+    import transformers
 
     backbone = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
                                          intermediate_size=64, image_size=56, patch_size=14,

@@ -303,6 +303,9 @@ def test_orchestrate_cancel_stops_jobs_and_the_orchestrator(tmp_path, slurm_clus
                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=err)
     try:
         job_id = running_job(results / "runs" / pretrain_key(cfg))
+        status = run_cli("--config", str(cfg), "--results", str(results), "status", "--json", cwd=tmp_path)
+        row = next(r for r in json.loads(status.stdout)["nodes"] if r["kind"] == "pretrain")
+        assert (row["state"], row["slurm"]) == ("running", {"job_id": job_id, "state": "RUNNING"})
         done = run_cli("--config", str(cfg), "--results", str(results), "cancel", "--json", cwd=tmp_path)
         assert done.returncode == 0, done.stderr
         out = json.loads(done.stdout)

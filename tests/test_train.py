@@ -157,3 +157,10 @@ def test_default_augmentation_is_the_papers_and_independent_of_workers(tmp_path)
     assert states_equal(a, b) and not states_equal(a, c)
     with pytest.raises(TrainingError, match="bad augmentation options"):
         train(tiny_config(augment={"no_such_option": 1}), data, tmp_path / "bad")
+
+
+def test_tensorboard_without_the_package_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "torch.utils.tensorboard", None)   # import fails
+    with pytest.raises(TrainingError, match="needs the tensorboard package"):
+        train(tiny_config(iters=1, tensorboard=True), synthetic_dataset(2, 32, 64, 32), tmp_path,
+              transform=shift_and_gain)

@@ -23,7 +23,8 @@ def node_rows(store, experiment_id: int) -> list[dict]:
     from orchestrator.store import RUNNING
     now = time.time()
     rows = []
-    for n in store.nodes(experiment_id=experiment_id):
+    nodes = store.nodes(experiment_id=experiment_id)
+    for n in nodes:
         progress = None
         if n.kind in ("pretrain", "finetune", "mix") and n.run_dir and n.state != "done":
             rec = last_log_record(Path(n.run_dir))
@@ -38,6 +39,10 @@ def node_rows(store, experiment_id: int) -> list[dict]:
         rows.append({"key": n.key, "name": n.name, "kind": n.kind, "state": n.state if lease_ok else "stale",
                      "attempts": n.attempts, "seconds": seconds, "host": n.host, "job_id": n.job_id,
                      "progress": progress, "error": n.error, "code_commit": n.code_commit, "code_dirty": n.code_dirty})
+    from orchestrator.executors.slurm import node_slurm_states  # nodes run as Slurm jobs: newest job and its state
+    slurm = node_slurm_states((n.key, n.job_id, n.run_dir) for n in nodes if n.state != "done")
+    for r in rows:
+        r["slurm"] = slurm.get(r["key"])
     return rows
 
 
@@ -72,6 +77,8 @@ def run(args) -> int:
                 prog += f" ETA {format_seconds(p['eta_s'])}"
         took = format_seconds(r["seconds"]) if r["seconds"] is not None else ""
         note = ((r["error"] or "").strip().splitlines() or [""])[0][:100]
+        if r.get("slurm"):
+            note = f"slurm {r['slurm']['job_id']} {r['slurm']['state'] or '?'}" + (f"  {note}" if note else "")
         state = r["state"] + (f" ({r['attempts']})" if r["attempts"] and r["attempts"] > 1 else "")
         print(f"{r['name']:<28} {r['kind']:<9} {state:<12} {prog:<22} {took:>8}  {r['key']:<20} {note}")
     print("  ".join(f"{k}: {v}" for k, v in sorted(counts.items())) or "no nodes")

@@ -1,11 +1,14 @@
 """`orchestrate train`: one training run by hand (the same `stereo.train.train` the jobs call).
 
 Rerunning with the same --out resumes from the last checkpoint in it; the final checkpoint is OUT/final.pt.
+Several GPUs: `torchrun --nproc_per_node N $(which orchestrate) train ...` (each rank takes its share of the
+global batch; rank 0 writes and reports).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from orchestrator.cli.common import add_dataset_arguments, emit_json, progress, resolve_dataset
@@ -102,12 +105,14 @@ def run(args) -> int:
     config.validate()
     _check_model(config)
     dataset = training_dataset(args)
-    bar = progress(total=config.iters, desc=f"train {config.model}", unit="it")
+    main_rank = os.environ.get("RANK", "0") == "0"       # under torchrun only rank 0 reports
+    bar = progress(total=config.iters, desc=f"train {config.model}", unit="it", disable=None if main_rank else True)
 
     def report(done: int, total: int, loss: float) -> None:
-        bar.n = done
+        if bar.n == 0 and done > 1:                    # resumed: the rate (and ETA) counts only new iterations
+            bar.initial = bar.n = bar.last_print_n = done - 1
         bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
-        bar.refresh()
+        bar.update(done - bar.n)
 
     try:
         result = train(config, dataset, args.out, progress=report)
@@ -115,6 +120,8 @@ def run(args) -> int:
         bar.close()
     summary = {"checkpoint": str(result.checkpoint), "iters": result.iters, "final_loss": result.final_loss,
                "seconds": result.seconds}
+    if not main_rank:
+        return 0
     if args.json:
         emit_json(summary)
     else:

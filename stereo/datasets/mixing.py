@@ -110,10 +110,11 @@ class MixedDataset:
         return counts
 
     def fingerprint(self) -> str:
-        """Hash of the children's fingerprints in order (and the shares when weighted)."""
+        """Hash of the children's fingerprints in order (and the shares when weighted): content only, like
+        `StereoDataset.fingerprint`, so renaming a dataset in the configuration keeps the mix's key."""
         h = hashlib.sha256(b"weighted" if self.shares is not None else b"concat")
         for child in self.datasets:
-            h.update(f"\0{child.name}\0{child.fingerprint()}".encode())
+            h.update(f"\0{child.fingerprint()}".encode())
         if self.shares is not None:
             h.update(("\0" + ",".join(f"{s:.12g}" for s in self.shares)).encode())
         return h.hexdigest()[:16]

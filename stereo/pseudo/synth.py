@@ -314,8 +314,8 @@ def synthesize(images_dir, depth_dir, out_dir, depth_kind: str = "inverse", fill
                          sharpen_threshold=float(sharpen_threshold), depth_tolerance=float(depth_tolerance),
                          png_compression=int(png_compression))
     params.check()
-    if depth_model is None and depth_dir is None:
-        raise SynthError("give a depth folder or a depth model")
+    if (depth_model is None) == (depth_dir is None):
+        raise SynthError("give either a depth folder or a depth model (not both)")
     if depth_model is None and not Path(depth_dir).is_dir():
         raise FormatError(depth_dir, "depth folder does not exist")
     images = list_images(images_dir)
@@ -323,7 +323,9 @@ def synthesize(images_dir, depth_dir, out_dir, depth_kind: str = "inverse", fill
     out_dir.mkdir(parents=True, exist_ok=True)
     layout.remove_stale_temporaries(out_dir)
     manifest = _load_manifest(out_dir, params)
-    done = {name: rec for name, rec in manifest.get("images", {}).items() if layout.is_complete(out_dir, name)}
+    names = {name for name, _ in images}
+    done = {name: rec for name, rec in manifest.get("images", {}).items()
+            if name in names and layout.is_complete(out_dir, name)}
     manifest = {"format": "pseudo", "version": MANIFEST_VERSION, "params": params.to_json(),
                 "images_dir": str(Path(images_dir).resolve()),
                 "depth_dir": str(Path(depth_dir).resolve()) if depth_dir is not None else None,
@@ -367,8 +369,10 @@ def _run(ctx: _Context, todo: list[str], workers: int, progress) -> Iterable[tup
         _init_worker(ctx, single_thread=False)
         yield from wrap(synth_one(name) for name in todo)
         return
-    with multiprocessing.get_context().Pool(min(workers, len(todo)), initializer=_init_worker,
-                                            initargs=(ctx, True)) as pool:
+    # spawn, not fork: a forked child inherits OpenCV's (and torch's) thread pools mid-state and can deadlock in
+    # its first call into them; spawned workers start clean (each pays its imports once, about a second)
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker,
+                                                   initargs=(ctx, True)) as pool:
         chunk = max(1, min(8, len(todo) // (4 * workers)))
         yield from wrap(pool.imap_unordered(_pool_task, todo, chunksize=chunk))
 

@@ -1,0 +1,181 @@
+"""Scheduler makespan against the lower bound, and scheduling overhead per node.
+
+The paper's graph (1 pretrain, 11 fine-tunes, 11 mixes, 92 evaluations; each mix waits for the ranking, i.e.
+for every single-run evaluation) runs through the real `Scheduler` and a real SQLite store, on an executor
+whose jobs take simulated durations on a virtual clock: whenever the scheduler would sleep, the clock jumps
+to the next job end. Makespan is compared with max(critical path, total work / N) for N slots; the overhead
+is the wall time the scheduler itself spends per node (claims, heartbeats, records, planning the next step).
+
+    python benchmarks/scheduler.py [--slots 1 8 64] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import orchestrator.scheduler as scheduler_module  # noqa: E402
+from orchestrator.executors.base import Executor, Job, JobState, Task  # noqa: E402
+from orchestrator.plan import Plan, PlanNode, critical_path  # noqa: E402
+from orchestrator.scheduler import Scheduler  # noqa: E402
+from orchestrator.store import Store  # noqa: E402
+
+BENCHMARKS = ("kitti12", "kitti15", "middlebury", "eth3d")
+
+
+class VirtualClock:
+    def __init__(self):
+        self.now = 0.0
+        self.ends: list[float] = []
+
+    def sleep(self, seconds: float) -> None:
+        pending = [t for t in self.ends if t > self.now]
+        self.now = min(pending) if pending else self.now + seconds
+
+
+class SimJob(Job):
+    def __init__(self, task: Task, end: float, clock: VirtualClock, executor: "SimExecutor"):
+        super().__init__(task, f"sim:{task.key}")
+        self.end, self.clock, self.executor = end, clock, executor
+        self._released = False
+
+    def state(self) -> JobState:
+        if self.clock.now < self.end:
+            return JobState.RUNNING
+        if not self._released:
+            self._released = True
+            self.executor.free += 1
+        return JobState.DONE
+
+    def cancel(self) -> None:
+        self.end = self.clock.now
+
+    def result(self, timeout=None, poll=0.1) -> dict:
+        outputs = {"checkpoint": f"/sim/{self.task.key}.pt"}
+        if self.task.kind == "evaluate":
+            outputs = {"evaluation": {"benchmark": self.task.spec["benchmark"], "protocol": "stereo-anything",
+                                      "metric": "d1", "value": 1.0, "mean": {"d1": 1.0}, "images": []}}
+        return {"status": "ok", "outputs": outputs, "seconds": self.end}
+
+
+class SimExecutor(Executor):
+    name = "simulated"
+
+    def __init__(self, slots: int, durations: dict[str, float], clock: VirtualClock):
+        self.free, self.slots, self.durations, self.clock = slots, slots, durations, clock
+        self.starts: dict[str, float] = {}
+
+    def free_for(self, task: Task) -> bool:
+        return self.free > 0
+
+    def submit(self, task: Task) -> Job:
+        self.free -= 1
+        end = self.clock.now + self.durations[task.key]
+        self.clock.ends.append(end)
+        self.starts[task.key] = self.clock.now
+        return SimJob(task, end, self.clock, self)
+
+    def attach(self, job_id: str, task: Task):
+        return None
+
+    def capacity(self) -> int:
+        return self.slots
+
+
+def paper_graph(rng: np.random.Generator) -> tuple[Plan, dict[str, float]]:
+    """The paper's nodes with durations in seconds (8 it/s trainings, ±10 % per dataset; 90 s evaluations)."""
+    plan, durations = Plan(), {}
+
+    def add(key, kind, deps, seconds, **spec):
+        plan.add(PlanNode(key=key, kind=kind, name=key, spec={"kind": kind, **spec}, deps=deps, role=kind,
+                          label=key, cost=seconds, gpus=1))
+        durations[key] = seconds
+
+    def evals(model):
+        keys = []
+        for b in BENCHMARKS:
+            key = f"eval:{model}@{b}"
+            add(key, "evaluate", [model], 90.0 * rng.uniform(0.8, 1.2), benchmark=b, model_node=model, metric="d1",
+                dataset={"name": b})
+            keys.append(key)
+        return keys
+
+    add("pretrain", "pretrain", [], 2 * 31250 / 8.0)
+    evals("pretrain")
+    single_evals = []
+    for i in range(11):
+        add(f"finetune:{i}", "finetune", ["pretrain"], 31250 / 8.0 * rng.uniform(0.9, 1.1))
+        single_evals += evals(f"finetune:{i}")
+    for k in range(1, 12):  # a mix waits for the ranking: every single run's evaluations
+        add(f"mix:{k}", "mix", ["pretrain", *single_evals], 81000 / 8.0 * rng.uniform(0.9, 1.1))
+        evals(f"mix:{k}")
+    return plan, durations
+
+
+def run(slots: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    plan, durations = paper_graph(rng)
+    clock = VirtualClock()
+    with tempfile.TemporaryDirectory() as tmp:
+        store = Store(f"sqlite:///{tmp}/bench.db")
+        store.add_nodes([n.as_row() for n in plan])
+        executor = SimExecutor(slots, durations, clock)
+        sched = Scheduler(store, executor, Path(tmp) / "runs", lease_seconds=3600, display=False, poll_seconds=1.0)
+        real_sleep = scheduler_module.time.sleep
+        scheduler_module.time.sleep = clock.sleep
+        started = time.perf_counter()
+        try:
+            report = sched.run(plan)
+        finally:
+            scheduler_module.time.sleep = real_sleep
+        wall = time.perf_counter() - started
+        store.close()
+    assert len(report.done) == len(plan) and not report.failed
+    cp = max(critical_path(plan).values())
+    work = sum(durations.values())
+    bound = max(cp, work / slots)
+    rigid = max(bound, rigid_bound(plan, durations, slots))
+    return {"slots": slots, "nodes": len(plan), "makespan_s": clock.now, "bound_s": bound, "ratio": clock.now / bound,
+            "rigid_bound_s": rigid, "rigid_ratio": clock.now / rigid,
+            "critical_path_s": cp, "work_s": work, "overhead_per_node_s": wall / len(plan)}
+
+
+def rigid_bound(plan: Plan, durations: dict[str, float], slots: int) -> float:
+    """A lower bound that knows jobs use one slot each, without preemption: the mixes start after the ranking
+    barrier (at the earliest: pretrain + the longest fine-tune with its longest evaluation); then 11 mixes on N
+    slots need at least the (N)-th plus the (N+1)-th longest mix when there are more mixes than slots (two of
+    the N+1 longest share a slot), plus the shortest mix evaluation after the last mix."""
+    def evals_of(key):
+        return [durations[n.key] for n in plan if n.kind == "evaluate" and n.deps == [key]]
+    singles = [n.key for n in plan if n.kind == "finetune"]
+    barrier = durations["pretrain"] + max(durations[k] + max(evals_of(k)) for k in singles)
+    mixes = sorted((durations[n.key] for n in plan if n.kind == "mix"), reverse=True)
+    tail = min(min(evals_of(n.key)) for n in plan if n.kind == "mix")
+    phase = mixes[0]
+    if len(mixes) > slots:
+        phase = max(phase, mixes[slots - 1] + mixes[slots])
+    return barrier + phase + tail
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--slots", type=int, nargs="+", default=[1, 8, 64])
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    print(f"{'slots':>5} {'nodes':>5} {'makespan h':>10} {'bound h':>8} {'ratio':>6} {'rigid bound h':>13} "
+          f"{'ratio':>6} {'overhead/node':>14}")
+    for n in args.slots:
+        r = run(n, args.seed)
+        print(f"{r['slots']:>5} {r['nodes']:>5} {r['makespan_s'] / 3600:>10.2f} {r['bound_s'] / 3600:>8.2f} "
+              f"{r['ratio']:>6.3f} {r['rigid_bound_s'] / 3600:>13.2f} {r['rigid_ratio']:>6.3f} "
+              f"{r['overhead_per_node_s'] * 1000:>11.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
