@@ -40,15 +40,17 @@ def fill(store: Store, nodes: int) -> None:
             rows.append({"key": f"e{i:06d}{b}", "kind": "evaluate", "name": f"eval {i} {b}",
                          "spec": {"kind": "evaluate"}, "deps": [f"m{i:06d}"], "role": "eval", "label": f"D{i}@{b}"})
     store.add_nodes(rows, exp)
-    for r in rows:
-        store.claim(r["key"], "bench", 60)
-        ev = None
-        if r["kind"] == "evaluate":
-            b = r["key"][7:]
-            ev = {"model_key": r["deps"][0], "benchmark": b, "dataset": b, "protocol": "stereo-anything",
-                  "metric": "d1", "value": (hash(r["key"]) % 1000) / 10.0, "mean": {"d1": 1.0},
-                  "images": [{"name": f"img{j}", "valid_pixels": 100, "d1": 1.0} for j in range(20)]}
-        store.finish(r["key"], "bench", DONE, evaluation=ev, result={"status": "ok", "outputs": {}})
+    from sqlalchemy import insert, update
+    from orchestrator.store import Evaluation, ImageMetric, Node
+    with store.session() as s:   # outcomes in bulk (the per-node claim/finish path is the scheduler benchmark's)
+        s.execute(update(Node).values(state=DONE, result={"status": "ok", "outputs": {}}))
+        evals = [{"id": n + 1, "node_key": r["key"], "model_key": r["deps"][0], "benchmark": r["key"][7:],
+                  "dataset": r["key"][7:], "protocol": "stereo-anything", "metric": "d1",
+                  "value": (n * 7919 % 1000) / 10.0, "metrics": {"d1": 1.0}, "n_images": 20}
+                 for n, r in enumerate(r for r in rows if r["kind"] == "evaluate")]
+        s.execute(insert(Evaluation), evals)
+        s.execute(insert(ImageMetric), [{"evaluation_id": e["id"], "image": f"img{j}", "valid_pixels": 100,
+                                         "metrics": {"d1": 1.0}} for e in evals for j in range(20)])
 
 
 def time_export(tmp: Path, nodes: int) -> None:
