@@ -15,7 +15,6 @@ which removes the page faults of the per-item 0.5-2 MB arrays.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import sys
 import tempfile
 import time
@@ -28,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stereo.datasets import build_dataset
+from stereo.memory import keep_freed_memory
 from stereo.transforms import build_train_transform
 
 KITTI_H, KITTI_W = 375, 1242
@@ -61,20 +61,6 @@ def time_round(fn, items: list[int]) -> float:
     for i in items:
         fn(i)
     return (time.perf_counter() - t0) / len(items)
-
-
-def keep_freed_memory() -> bool:
-    """Ask glibc to serve large arrays from a retained heap instead of fresh mmap pages (each decoded image,
-    disparity and crop is a new 0.5-2 MB array; fresh pages cost a page fault per 4 KiB). False if not glibc.
-
-    The same two `mallopt` calls (or MALLOC_MMAP_THRESHOLD_=67108864 MALLOC_TRIM_THRESHOLD_=268435456 in the
-    environment) belong in a training DataLoader's worker_init_fn.
-    """
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        return bool(libc.mallopt(-3, 64 << 20)) and bool(libc.mallopt(-1, 256 << 20))  # M_MMAP_/M_TRIM_THRESHOLD
-    except (OSError, AttributeError):
-        return False
 
 
 def measure(raw, loader, decode, augment, items: list[int], rounds: int) -> dict:
@@ -150,7 +136,7 @@ def main(argv=None) -> int:
         report("default allocator", measure(raw, loader, decode, augment, items, args.rounds))
         if not args.no_malloc_phase:
             if keep_freed_memory():
-                report("glibc keeping freed memory (mallopt, as a DataLoader worker_init_fn would set)",
+                report("glibc keeping freed memory (stereo.memory, as the trainer sets in its DataLoader workers)",
                        measure(raw, loader, decode, augment, items, args.rounds))
             else:
                 print("(not glibc: the allocator phase is skipped)")

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from stereo import distributed
 from stereo.errors import ModelError, TrainingError
+from stereo.memory import init_loader_worker, keep_freed_memory
 from stereo.models import canonical_name, create_model, load_checkpoint, load_weights
 from stereo.models.checkpoint import atomic_torch_save, model_state
 from stereo.models.loss import sequence_loss
@@ -357,8 +358,11 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
 
     data = dataset.with_transform(transform if transform is not None else _training_transform(config))
     sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, config.iters, info.rank, info.world_size)
+    if config.workers == 0:
+        keep_freed_memory()  # the main process decodes: same allocator setting as the workers get
     loader = DataLoader(data, batch_sampler=sampler, num_workers=config.workers, collate_fn=collate,
-                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed))
+                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed),
+                        worker_init_fn=init_loader_worker)
 
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
