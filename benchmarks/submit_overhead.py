@@ -50,13 +50,14 @@ def measure(executor, tasks) -> dict:
             "all_done_s": max(latency)}
 
 
-def run_experiment(base: Path, executor: str) -> float:
-    """Wall time of the tiny experiment through `executor` (fresh results folder each time)."""
+def run_experiment(base: Path, executor: str) -> tuple[float, str]:
+    """Wall time of the tiny experiment through `executor` (fresh results folder each time), and its name."""
     results = base / f"results-{executor}"
     demo = subprocess.run([sys.executable, "-m", "orchestrator", "demo", "--help"], capture_output=True).returncode == 0
     if demo:
         cmd = [sys.executable, "-m", "orchestrator", "--results", str(results), "--executor", executor, "demo",
                "--quick"]
+        what = "orchestrate demo --quick"
     else:
         from orchestrator_data import tiny_experiment
         cfg = tiny_experiment(base, lease=30.0, extra={"model.args": {"max_disp": 16, "stem": 8, "feat": 16,
@@ -64,12 +65,13 @@ def run_experiment(base: Path, executor: str) -> float:
                                                         "executor.slurm": {"cpus_per_task": 1, "poll_s": 0.5}})
         cmd = [sys.executable, "-m", "orchestrator", "--config", str(cfg), "--results", str(results), "--executor",
                executor, "rank", "--quiet"]
+        what = "9-node rank experiment"
     t0 = time.perf_counter()
     done = subprocess.run(cmd, cwd=str(base), capture_output=True, text=True)
     took = time.perf_counter() - t0
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
-    return took
+    return took, what
 
 
 def main() -> int:
@@ -97,9 +99,9 @@ def main() -> int:
               f"ratio {slu['latency_s'] / loc['latency_s']:.1f}x   (median per node)")
         print(f"  all {args.nodes} done             local {loc['all_done_s']:8.2f} s    slurm {slu['all_done_s']:8.2f} s")
         if not args.skip_rank:
-            t_local = run_experiment(base, "local")
-            t_slurm = run_experiment(base, "slurm")
-            print(f"tiny experiment wall time: local {t_local:.1f} s, slurm {t_slurm:.1f} s "
+            t_local, what = run_experiment(base, "local")
+            t_slurm, _ = run_experiment(base, "slurm")
+            print(f"{what} wall time: local {t_local:.1f} s, slurm {t_slurm:.1f} s "
                   f"(ratio {t_slurm / t_local:.2f}x)")
     return 0
 

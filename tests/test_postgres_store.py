@@ -4,6 +4,7 @@ never overlap; two orchestrators on one PostgreSQL store run each node exactly o
 a schema of its own (search_path), dropped afterwards."""
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import subprocess
@@ -20,6 +21,13 @@ from orchestrator_data import tiny_experiment
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, SCHEMA_VERSION, Store, StoreError
 
 SMALL_MODEL = {"max_disp": 16, "stem": 8, "feat": 16, "width": 8}
+
+try:  # the SQLite store tests that open their store through `_store(tmp_path)` run here against PostgreSQL too
+    import test_store as sqlite_store_tests
+    REUSED = sorted(name for name, fn in vars(sqlite_store_tests).items() if name.startswith("test_")
+                    and "_store(tmp_path)" in inspect.getsource(fn) and "sqlite" not in inspect.getsource(fn))
+except ImportError:
+    sqlite_store_tests, REUSED = None, []
 
 
 @pytest.fixture
@@ -41,6 +49,12 @@ def url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'experiments.db'}"
     return request.getfixturevalue("pg_url")
+
+
+@pytest.mark.parametrize("name", REUSED)
+def test_the_sqlite_store_tests_pass_on_postgresql(name, tmp_path, pg_url, monkeypatch):
+    monkeypatch.setattr(sqlite_store_tests, "_store", lambda _tmp: Store(pg_url))
+    getattr(sqlite_store_tests, name)(tmp_path)
 
 
 def rows(n: int, prefix: str = "k") -> list[dict]:
@@ -170,6 +184,31 @@ def test_claims_from_two_hosts_never_overlap(pg_url):
     owners = {n.key: n.lease_owner for n in store.nodes()}
     assert {k for k, o in owners.items() if o == "hostA:101:aaaa"} == won[0]
     assert all(n.attempts == 1 for n in store.nodes())
+
+
+OPENER = r"""
+import sys, time
+from orchestrator.store import Store
+start = float(sys.argv[2])
+while time.time() < start:
+    time.sleep(0.0005)
+Store(sys.argv[1]).upsert_experiment("e", "stereo-anything", [], {})
+print("ok")
+"""
+
+
+def test_orchestrators_opening_an_empty_database_at_once_create_one_store(pg_url):
+    start = time.time() + 4.0
+    procs = [subprocess.Popen([sys.executable, "-c", OPENER, pg_url, str(start)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    outs = [p.communicate(timeout=60) for p in procs]
+    assert [o[0].strip() for o in outs] == ["ok"] * 3, [o[1][-1500:] for o in outs]
+    store = Store(pg_url, create=False)
+    assert [e.name for e in store.experiments()] == ["e"]
+    engine = create_engine(pg_url)
+    with engine.connect() as c:
+        assert c.execute(text("SELECT count(*) FROM meta")).scalar() == 1
+    engine.dispose()
 
 
 def test_two_orchestrators_on_one_postgresql_store_run_each_node_once(tmp_path, pg_url):

@@ -47,16 +47,16 @@ def run_cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.Completed
                           text=True, timeout=timeout)
 
 
-def slurm_jobs(workdir: Path, since: float) -> list[dict]:
-    """Every Slurm job submitted from `workdir` since `since` (sacct: the cluster's own record)."""
+def slurm_jobs(workdir: Path | None, since: float, name: str | None = None) -> list[dict]:
+    """Every Slurm job submitted from `workdir` (or named `name`) since `since` (sacct: the cluster's record)."""
     start = datetime.fromtimestamp(since - 5).strftime("%Y-%m-%dT%H:%M:%S")
     out = subprocess.run(["sacct", "-n", "-X", "-P", "-S", start, "-o", "JobID,JobName%60,State,WorkDir%300"],
                          capture_output=True, text=True, check=True).stdout
     rows = []
     for line in out.splitlines():
-        jid, name, state, wd = line.split("|")
-        if Path(wd) == workdir:
-            rows.append({"id": jid, "name": name, "state": state.split()[0]})
+        jid, name_, state, wd = line.split("|")
+        if (workdir is None or Path(wd) == workdir) and name in (None, name_):
+            rows.append({"id": jid, "name": name_, "state": state.split()[0]})
     return rows
 
 
@@ -278,6 +278,43 @@ def test_scancel_of_a_training_requeues_it_and_it_resumes_from_its_checkpoint(tm
     assert "submitting again (1/3)" in (run_dir / "job.log").read_text()
 
 
+def test_a_preempted_training_is_requeued_by_slurm_and_resumes(tmp_path, slurm_cluster):
+    """Real preemption: a job in the high-priority `urgent` partition takes every CPU; Slurm signals the training
+    (submitit checkpoints it: `NodeRunner.checkpoint`) and requeues it under the same job id; it resumes from
+    its last checkpoint."""
+    cfg = experiment(tmp_path, pre_iters=400)
+    run_dir = tmp_path / "results" / "runs" / pretrain_key(cfg)
+    preemptor: list[str] = []
+
+    def preempt():
+        try:
+            wait_until(lambda: (run_dir / "last.pt").exists() and slurm.read_job_id(run_dir), 150, "a checkpoint")
+        except AssertionError:
+            return
+        cpus = subprocess.run(["sinfo", "-h", "-o", "%c"], capture_output=True, text=True).stdout.split()[0]
+        out = subprocess.run(["sbatch", "--parsable", "-p", "urgent", f"--cpus-per-task={cpus}", "-o", "/dev/null",
+                              "--wrap", "sleep 1"], capture_output=True, text=True, check=True).stdout
+        preemptor.append(out.strip().split(";")[0])
+
+    watcher = threading.Thread(target=preempt, daemon=True)
+    watcher.start()
+    report, store = run_pretrain_only(cfg, tmp_path / "results")
+    watcher.join(5)
+    assert preemptor, "the training ended before it could be preempted"
+    assert report.exit_code == 0, report.failed
+    node = store.node(pretrain_key(cfg))
+    assert node.state == "done" and node.result["outputs"]["iters"] == 400
+    assert slurm.read_job_id(run_dir) == node.job_id      # requeued by Slurm: the same job, not a new one
+    starts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
+    assert len(starts) == 2 and "last.pt" in starts[1]["checkpoints"]
+    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in log] == list(range(1, 401))
+    assert all(r["time"] < starts[1]["time"] for r in log[:10])   # trained before the preemption, kept
+    out = subprocess.run(["sacct", "-n", "-D", "-X", "-P", "-j", node.job_id, "-o", "State"], capture_output=True,
+                         text=True).stdout.split()
+    assert "PREEMPTED" in out or "REQUEUED" in out, out     # Slurm's record of the preemption
+
+
 def test_a_failing_job_is_stored_as_failed_with_its_slurm_log(tmp_path, slurm_cluster):
     cfg = experiment(tmp_path)
     key = pretrain_key(cfg)
@@ -292,6 +329,38 @@ def test_a_failing_job_is_stored_as_failed_with_its_slurm_log(tmp_path, slurm_cl
     log_part = node.error.split("last lines of the Slurm log", 1)[1]
     assert f"{node.job_id}_0_log.err" in log_part and "0_l.png" in log_part   # the job's own stderr
     assert slurm.sacct_state(node.job_id) == "COMPLETED"            # Slurm ran it; the node itself failed
+
+
+def test_a_job_sbatch_refuses_fails_its_node_with_slurms_words(tmp_path, slurm_cluster):
+    cfg = experiment(tmp_path, slurm_block={"partition": "no-such-partition"})
+    report, store = run_pretrain_only(cfg, tmp_path / "results")
+    assert report.exit_code == 1
+    node = store.node(pretrain_key(cfg))
+    assert node.state == "failed" and "sbatch refused pretrain:SF" in node.error
+    assert "invalid partition" in node.error.lower()
+
+
+def test_a_job_still_queued_for_its_run_folder_is_adopted_not_submitted_again(tmp_path, slurm_cluster):
+    """An orchestrator killed between sbatch and recording the job id: the next submit finds the job through
+    the run folder and adopts it."""
+    from orchestrator.config import load_config
+    from orchestrator.plan import Planner
+    since = time.time()
+    cfg = experiment(tmp_path, pre_iters=5000)
+    node = Planner(load_config(cfg)).pretrain()
+    task = slurm.Task(key=node.key, kind=node.kind, name=node.name, spec=dict(node.spec, inputs={}),
+                      run_dir=tmp_path / "runs" / node.key, gpus=0)
+    options = {"cpus_per_task": 1, "poll_s": 0.5}
+    first = slurm.SlurmExecutor(tmp_path / "slurm", options).submit(task)
+    try:
+        second = slurm.SlurmExecutor(tmp_path / "slurm", options).submit(task)
+        assert second.job_id == first.job_id
+        recorded = wait_until(lambda: slurm_jobs(None, since, f"sa-pretrain-{node.key[:8]}"), 60,
+                              "the job in sacct")   # accounting records a job a moment after sbatch
+        assert [j["id"] for j in recorded] == [first.job_id]
+    finally:
+        first.cancel()
+    assert wait_until(lambda: slurm.sacct_state(first.job_id).startswith("CANCELLED"), 30, "CANCELLED")
 
 
 def test_orchestrate_cancel_stops_jobs_and_the_orchestrator(tmp_path, slurm_cluster):

@@ -314,8 +314,7 @@ class SlurmJob(Job):
         if self._cancelled:
             return self._finish(JobState.CANCELLED)
         if base in REQUEUE_STATES and self.requeues < self.executor.max_requeue:
-            self._resubmit()
-            return JobState.PENDING
+            return self._resubmit()
         return self._finish(JobState.FAILED)
 
     def _finish(self, state: JobState) -> JobState:
@@ -324,7 +323,7 @@ class SlurmJob(Job):
         self._copy_log()
         return state
 
-    def _resubmit(self) -> None:
+    def _resubmit(self) -> JobState:
         self.requeues += 1
         note = (f"\n[orchestrator] Slurm job {self.job_id} ended {self.slurm_state}; submitting again "
                 f"({self.requeues}/{self.executor.max_requeue}), resuming from the last checkpoint\n")
@@ -332,11 +331,19 @@ class SlurmJob(Job):
         with open(self.task.run_dir / JOB_LOG, "a") as fh:
             fh.write(note)
         self.executor.cache.forget(self.job_id)
-        self.job_id = self.executor._submit_job(self.task)
+        try:
+            job_id = self.executor._submit_job(self.task)
+        except StereoError as exc:  # sbatch refuses now (partition gone ...): the node fails with why
+            with open(self.task.run_dir / JOB_LOG, "a") as fh:
+                fh.write(f"[orchestrator] {exc}\n")
+            self._final = JobState.FAILED
+            return self._final
+        self.job_id = job_id
         self.history.append(self.job_id)
         self.submitted = time.time()
         self.executor.cache.watch(self.job_id)
         self.executor.on_resubmit(self)
+        return JobState.PENDING
 
     def _copy_log(self) -> None:
         """Append the Slurm job's output to the run folder's job.log (what `orchestrate logs` shows)."""
@@ -466,8 +473,15 @@ class SlurmExecutor(Executor):
         return job_id
 
     def submit(self, task: Task) -> SlurmJob:
+        """Submit `task`, unless its run folder names a job Slurm still runs or queues (an orchestrator killed
+        between sbatch and recording the id): that one is adopted, never submitted twice."""
         if self.cancel_requested(task.run_dir):
             raise CancelRequested(f"`orchestrate cancel` cancelled {task.name}")
+        alive = read_job_id(task.run_dir)
+        if alive and sacct_state(alive).split("+")[0] in RUNNING_STATES | PENDING_STATES:
+            job = SlurmJob(task, alive, self)
+            self._active[task.key] = job
+            return job
         task.write()
         (task.run_dir / CANCEL_FILE).unlink(missing_ok=True)  # an older cancel: this run goes on
         job = SlurmJob(task, self._submit_job(task), self)
