@@ -562,7 +562,7 @@ def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_
     if overrides and isinstance(data, dict):
         for assignment in overrides:
             apply_override(data, assignment)
-    if executor:
+    if executor and isinstance(data, dict):
         data.setdefault("executor", {})
         if data["executor"] is None:
             data["executor"] = {}

@@ -15,13 +15,14 @@ import shutil
 import signal
 import socket
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from orchestrator.executors.base import Executor, Job, JobState, Task
+from orchestrator.executors.base import Executor, Job, JobState, Task, read_result
 from orchestrator.plan import Plan, PlanNode, code_version, critical_path
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store
 
@@ -203,6 +204,9 @@ class Scheduler:
         self.clock = clock
         self.running: dict[str, Job] = {}
         self._attempted: set[str] = set()
+        self._held: set[str] = set()       # claimed keys whose leases the heartbeat thread renews
+        self._lost: set[str] = set()       # keys whose lease another orchestrator took
+        self._lock = threading.Lock()
 
     @property
     def executor(self) -> Executor:
@@ -222,7 +226,26 @@ class Scheduler:
         return Task(key=node.key, kind=node.kind, name=node.name, spec=spec, run_dir=(self.runs_dir / node.key).resolve(),
                     gpus=node.gpus)
 
+    def _drop(self, key: str) -> None:
+        with self._lock:
+            self._held.discard(key)
+
+    def _beat(self, stop: threading.Event) -> None:
+        """Renew our leases every heartbeat interval, also while the main loop waits on a slow job start."""
+        while not stop.wait(self.heartbeat_every):
+            with self._lock:
+                keys = list(self._held)
+            if not keys:
+                continue
+            try:
+                kept = self.store.heartbeat(keys, self.owner, self.lease)
+            except Exception:  # a busy or briefly unreachable store: try again at the next beat
+                continue
+            with self._lock:
+                self._lost.update(k for k in keys if k not in kept and k in self._held)
+
     def _record(self, node: PlanNode, job: Job, display: Display) -> None:
+        self._drop(node.key)
         state = job.state()
         if state == JobState.CANCELLED:
             return
@@ -253,7 +276,14 @@ class Scheduler:
                                 code=(commit, dirty), dead_owner=dead):
             return False
         self._attempted.add(node.key)
+        with self._lock:
+            self._held.add(node.key)
         task = self._task(node)
+        done = read_result(task.run_dir)
+        if done is not None and done.get("status") == "ok":
+            # the job finished but its orchestrator died before recording it: same key, same folder, same result
+            self._record(node, _Finished(task, done), display)
+            return True
         job = None
         if info.state == RUNNING and info.job_id:  # taken over from a dead orchestrator: its job may live on
             job = self.executor.attach(info.job_id, task)
@@ -263,6 +293,7 @@ class Scheduler:
             try:
                 job = self.executor.submit(task)
             except Exception as exc:
+                self._drop(node.key)
                 self.store.finish(node.key, self.owner, FAILED, error=f"cannot start the job: {exc}")
                 display.event(f"FAILED  {node.name}: cannot start the job: {exc}")
                 return True
@@ -278,12 +309,17 @@ class Scheduler:
         previous = signal.getsignal(signal.SIGTERM)
         if hasattr(signal, "SIGTERM") and _main_thread():
             signal.signal(signal.SIGTERM, _terminate)
+        stop = threading.Event()
+        beater = threading.Thread(target=self._beat, args=(stop,), name="heartbeat", daemon=True)
+        beater.start()
         try:
             return self._loop(plan, display)
         except BaseException:
             self._stop_all(display)
             raise
         finally:
+            stop.set()
+            beater.join(5)
             display.close()
             if _main_thread():
                 signal.signal(signal.SIGTERM, previous)
@@ -292,20 +328,20 @@ class Scheduler:
         priority = critical_path(plan)
         order = sorted(plan.nodes, key=lambda k: (-priority[k], k))
         ran: list[str] = []
-        last_beat = 0.0
         while True:
+            with self._lock:
+                lost, self._lost = self._lost, set()
+            for key in lost:  # our lease was taken (we stalled past it): stop duplicating the work
+                self._drop(key)
+                job = self.running.pop(key, None)
+                if job is not None:
+                    display.event(f"lost    {plan.nodes[key].name}: another orchestrator took it over")
+                    job.cancel()
             for key, job in list(self.running.items()):
                 if job.done():
                     self._record(plan.nodes[key], job, display)
                     ran.append(key)
                     del self.running[key]
-            now = time.monotonic()
-            if self.running and now - last_beat >= self.heartbeat_every:
-                kept = self.store.heartbeat(list(self.running), self.owner, self.lease)
-                for key in [k for k in self.running if k not in kept]:  # our lease was taken: stop duplicating
-                    display.event(f"lost    {plan.nodes[key].name}: another orchestrator took it over")
-                    self.running.pop(key).cancel()
-                last_beat = now
             info = {n.key: n for n in self.store.nodes(list(plan.nodes))}
             blocked = self._blocked(plan, info)
             started = False
@@ -318,7 +354,8 @@ class Scheduler:
                 node = plan.nodes[key]
                 if not all(info[d].state == DONE for d in node.deps if d in info):
                     continue
-                if not self.executor.free_for(self._probe(node)):
+                finished = read_result(self.runs_dir / key)
+                if not (finished and finished.get("status") == "ok") and not self.executor.free_for(self._probe(node)):
                     continue
                 started |= self._start(node, n, display)
             done = sum(1 for n in info.values() if n.state == DONE)
@@ -340,7 +377,7 @@ class Scheduler:
             time.sleep(self.poll)
 
     def _probe(self, node: PlanNode) -> Task:
-        return Task(key=node.key, kind=node.kind, name=node.name, spec={}, run_dir=self.runs_dir / node.key,
+        return Task(key=node.key, kind=node.kind, name=node.name, spec=node.spec, run_dir=self.runs_dir / node.key,
                     gpus=node.gpus)
 
     def _claimable(self, n) -> bool:
@@ -369,9 +406,27 @@ class Scheduler:
             try:
                 job.cancel()
             finally:
+                self._drop(key)
                 self.store.release(key, self.owner, INTERRUPTED, error="interrupted")
                 display.event(f"stopped {job.task.name} (interrupted; it resumes on the next run)")
         self.running.clear()
+
+
+class _Finished(Job):
+    """A result already in the run folder (recorded without running anything)."""
+
+    def __init__(self, task: Task, result: dict):
+        super().__init__(task, "finished")
+        self._result = result
+
+    def state(self) -> JobState:
+        return JobState.DONE
+
+    def cancel(self) -> None:
+        pass
+
+    def result(self, timeout: float | None = None, poll: float = 0.1) -> dict:
+        return self._result
 
 
 def _main_thread() -> bool:

@@ -195,6 +195,23 @@ class Store:
 
     # -------------------------------------------------------------------------------------------- schema
     def _check_schema(self, create: bool) -> None:
+        for attempt in range(5):  # another orchestrator may be creating the same store right now
+            try:
+                return self._check_schema_once(create)
+            except OperationalError as exc:
+                if "already exists" not in str(exc) or attempt == 4:
+                    raise StoreError(f"cannot open store {self.url}: {exc.orig}") from None
+                time.sleep(0.2)
+
+    def _create(self) -> None:
+        """Tables and the schema version in one transaction (concurrent creators: the version row is added once)."""
+        with self.engine.begin() as conn:
+            Base.metadata.create_all(conn)
+            with Session(conn) as s:
+                self._insert_ignore(s, Meta.__table__, [{"key": "schema_version", "value": str(SCHEMA_VERSION)}])
+                s.flush()
+
+    def _check_schema_once(self, create: bool) -> None:
         from sqlalchemy import inspect
         try:
             tables = set(inspect(self.engine).get_table_names())
@@ -203,13 +220,18 @@ class Store:
         if not tables:
             if not create:
                 raise StoreError(f"store {self.url} is empty")
-            self._create_schema()
+            self._create()
             return
         if "meta" not in tables:
             raise StoreError(f"{self.url} is not a store of this program (no meta table); refusing to touch it")
         with self.session() as s:
             row = s.get(Meta, "schema_version")
-            version = int(row.value) if row else 0
+            version = int(row.value) if row else None
+        if version is None:
+            if "nodes" in tables or not tables - {"meta"}:  # half-created by a concurrent first run: finish it
+                self._create()
+                return
+            version = 0
         if version == SCHEMA_VERSION:
             Base.metadata.create_all(self.engine)  # tables added without a version change (none so far)
             return
@@ -217,17 +239,6 @@ class Store:
             raise StoreError(f"store {self.url} has schema version {version}, newer than this program's "
                              f"{SCHEMA_VERSION}: upgrade the program (the store was left untouched)")
         self._migrate(version)
-
-    def _create_schema(self) -> None:
-        """Tables and schema version in one transaction. Orchestrators starting together on an empty PostgreSQL
-        database queue on an advisory lock; the later ones find the tables made (create_all checks first)."""
-        from sqlalchemy import text
-        with self.engine.begin() as conn:
-            if conn.dialect.name == "postgresql":
-                conn.execute(text("SELECT pg_advisory_xact_lock(1397900366)"))
-            Base.metadata.create_all(conn)
-            if conn.execute(select(Meta.key).where(Meta.key == "schema_version")).first() is None:
-                conn.execute(Meta.__table__.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
 
     def _migrate(self, version: int) -> None:
         """Bring an older store up to SCHEMA_VERSION, step by step, each step in one transaction."""
@@ -319,16 +330,23 @@ class Store:
             links = [{"experiment_id": experiment_id, "node_key": n["key"], "role": n.get("role", n["kind"]),
                       "label": n.get("label", n["name"]), "datasets": list(n.get("datasets", [])), "k": n.get("k"),
                       "ranking_id": n.get("ranking_id")} for n in nodes]
-            self._insert_ignore(s, ExperimentNode.__table__, links)
+            current = {row.node_key: row for row in s.scalars(
+                select(ExperimentNode).where(ExperimentNode.experiment_id == experiment_id))}
+            self._insert_ignore(s, ExperimentNode.__table__, [l for l in links if l["node_key"] not in current])
+            fields = ("role", "label", "datasets", "k", "ranking_id")
             for link in links:
-                s.execute(update(ExperimentNode).where(
-                    ExperimentNode.experiment_id == experiment_id, ExperimentNode.node_key == link["node_key"])
-                    .values(role=link["role"], label=link["label"], datasets=link["datasets"], k=link["k"],
-                            ranking_id=link["ranking_id"]).execution_options(synchronize_session=False))
-                # the row this node stands for (e.g. MIX 3) now means this node, not an older one
-                s.execute(delete(ExperimentNode).where(
-                    ExperimentNode.experiment_id == experiment_id, ExperimentNode.role == link["role"],
-                    ExperimentNode.label == link["label"], ExperimentNode.node_key != link["node_key"]))
+                row = current.get(link["node_key"])
+                if row is not None and any(getattr(row, f) != link[f] for f in fields):
+                    s.execute(update(ExperimentNode).where(
+                        ExperimentNode.experiment_id == experiment_id, ExperimentNode.node_key == link["node_key"])
+                        .values(**{f: link[f] for f in fields}).execution_options(synchronize_session=False))
+            # a row (e.g. MIX 3) now means the node planned for it, not an older one
+            wanted = {(l["role"], l["label"]): l["node_key"] for l in links}
+            stale = [row.node_key for row in current.values()
+                     if wanted.get((row.role, row.label), row.node_key) != row.node_key]
+            if stale:
+                s.execute(delete(ExperimentNode).where(ExperimentNode.experiment_id == experiment_id,
+                                                       ExperimentNode.node_key.in_(stale)))
 
     def node(self, key: str) -> Node | None:
         with self.session() as s:

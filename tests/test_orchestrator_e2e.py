@@ -82,8 +82,19 @@ def test_rank_mix_export_twice_second_run_trains_nothing(tmp_path, capsys):
     node = singles[0]["node"]
     assert main(["--config", str(cfg), "logs", node[:8]]) == 0
     assert main(["--config", str(cfg), "mix", "--up-to", "3", "--quiet"]) == 2   # more than ranked
+    before = time.time()
     assert main(["--config", str(cfg), "rank", "--quiet", "--rerun", "eval:SF@eth3d"]) == 0
-    assert _attempt_lines(tmp_path) == attempts + 1                             # exactly that node again
+    again = [n.name for n in store.nodes() if n.started_at > before]
+    assert again == ["eval:SF@eth3d"]                                            # exactly that node again
+    assert _values(_export(cfg, capsys)) == _values(first)
+    # a lost store is rebuilt from the run folders: same keys, same folders, nothing runs again
+    lines = _attempt_lines(tmp_path)
+    store.close()
+    for path in (tmp_path / "results").glob("experiments.db*"):
+        path.unlink()
+    assert main(["--config", str(cfg), "mix", "--up-to", "2", "--quiet"]) == 0
+    assert _attempt_lines(tmp_path) == lines
+    assert _values(_export(cfg, capsys)) == _values(first)
 
 
 def _kill_experiment(base: Path) -> Path:

@@ -120,3 +120,26 @@ def test_two_processes_never_claim_the_same_node(tmp_path):
         p.join(30)
     assert sorted(got[0] + got[1]) == keys and not set(got[0]) & set(got[1])
     assert all(n.state == RUNNING for n in Store(url).nodes())
+
+
+def _opener(url: str, out) -> None:
+    try:
+        Store(url).upsert_experiment("e", "stereo-anything", [], {})
+        out.put("ok")
+    except Exception as exc:  # reported to the parent, which asserts on it
+        out.put(repr(exc))
+
+
+def test_concurrent_first_opens_create_one_consistent_store(tmp_path):
+    ctx = mp.get_context("fork")
+    for round_ in range(3):
+        url = f"sqlite:///{tmp_path / f'new{round_}.db'}"
+        out = ctx.Queue()
+        procs = [ctx.Process(target=_opener, args=(url, out)) for _ in range(4)]
+        for p in procs:
+            p.start()
+        results = [out.get(timeout=60) for _ in procs]
+        for p in procs:
+            p.join(30)
+        assert results == ["ok"] * 4
+        assert [e.name for e in Store(url).experiments()] == ["e"]

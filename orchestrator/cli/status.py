@@ -19,6 +19,7 @@ def register(subparsers) -> None:
 
 def node_rows(store, experiment_id: int) -> list[dict]:
     from pathlib import Path
+    from orchestrator.plan import KINDS
     from orchestrator.scheduler import last_log_record
     from orchestrator.store import RUNNING
     now = time.time()
@@ -43,6 +44,8 @@ def node_rows(store, experiment_id: int) -> list[dict]:
     slurm = node_slurm_states((n.key, n.job_id, n.run_dir) for n in nodes if n.state != "done")
     for r in rows:
         r["slurm"] = slurm.get(r["key"])
+    order = {kind: i for i, kind in enumerate(KINDS)}
+    rows.sort(key=lambda r: (order.get(r["kind"], len(order)), r["name"]))
     return rows
 
 

@@ -87,6 +87,7 @@ def _child(request: dict) -> None:
 
 def serve() -> int:
     _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the orchestrator's to handle (it stops the jobs)
     _warm_up()
     out = sys.stdout
     out.write(json.dumps({"ready": os.getpid()}) + "\n")

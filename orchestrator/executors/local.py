@@ -219,10 +219,15 @@ class LocalExecutor(Executor):
         return len(self.gpu_ids) + self.cpu_slots if self.gpu_ids else self.cpu_slots
 
     def _wants(self, task: Task) -> int:
-        """GPUs the task gets (0: a CPU slot)."""
+        """GPUs the task gets (0: a CPU slot): at most what it asks and what exists, and a divisor of its batch
+        size (DDP splits the global batch evenly over the ranks)."""
         if not self.gpu_ids or task.gpus == 0:
             return 0
-        return max(1, min(task.gpus, len(self.gpu_ids)))
+        n = max(1, min(task.gpus, len(self.gpu_ids)))
+        batch = int((task.spec.get("schedule") or {}).get("batch_size") or 0)
+        while batch and n > 1 and batch % n:
+            n -= 1
+        return n
 
     def free_for(self, task: Task) -> bool:
         for job in list(self._jobs.values()):
