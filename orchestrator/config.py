@@ -326,7 +326,8 @@ def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
     fmt = r.string(v["format"], path + ("format",))
     synth = v.get("synth")
     if synth is not None:  # arguments of stereo.pseudo.synthesize; its folders are relative to this file
-        synth = dict(r.mapping(synth, path + ("synth",), allowed=set(synth) if isinstance(synth, dict) else ()))
+        from stereo.pseudo.synth import SYNTH_KEYS
+        synth = dict(r.mapping(synth, path + ("synth",), allowed=SYNTH_KEYS))
         for key in ("images_dir", "depth_dir"):
             if synth.get(key) is not None:
                 synth[key] = str(r.path(synth[key], path + ("synth", key)))

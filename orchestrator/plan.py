@@ -132,7 +132,10 @@ class Planner:
         if not ds.synth:
             return None
         if ds.name not in self._synth:
-            inputs = {"kind": "synth", "synth": dict(ds.synth), "format": ds.format, "revision": self.config.revision}
+            from stereo.pseudo.synth import NON_RESULT_KEYS, collection_fingerprint
+            options = {k: v for k, v in ds.synth.items() if k not in NON_RESULT_KEYS}
+            inputs = {"kind": "synth", "synth": options, "format": ds.format, "revision": self.config.revision,
+                      "collection": collection_fingerprint(ds.synth["images_dir"], ds.synth.get("depth_dir"))}
             key = content_key(inputs)
             self._synth[ds.name] = PlanNode(
                 key=key, kind="synth", name=f"synth:{ds.label}", deps=[], role="synth", label=ds.label,
