@@ -213,6 +213,10 @@ class Scheduler:
         """The executor, created on first need (a run with nothing to do starts no worker)."""
         if self._executor is None:
             self._executor = self._make_executor()
+            hooks = getattr(self._executor, "resubmit_hooks", None)
+            if hooks is not None:  # a job submitted again (Slurm requeue) has a new id: keep the node's current
+                hooks.append(lambda job: self.store.set_job(job.task.key, self.owner, job.job_id,
+                                                            str(job.task.run_dir)))
         return self._executor
 
     def close(self) -> None:

@@ -268,6 +268,7 @@ def test_scancel_of_a_training_requeues_it_and_it_resumes_from_its_checkpoint(tm
     assert slurm.sacct_state(cancelled[0]) == "CANCELLED"
     new_id = slurm.read_job_id(run_dir)
     assert new_id != cancelled[0] and slurm.sacct_state(new_id) == "COMPLETED"
+    assert node.job_id == new_id   # the store follows the resubmitted job, not the cancelled one
 
     starts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
     assert len(starts) == 2 and starts[0]["checkpoints"] == [] and "last.pt" in starts[1]["checkpoints"]

@@ -141,8 +141,9 @@ def _left_images(data: ReportData, specs: dict[str, Any]) -> None:
         options = {k: v for k, v in (ds.get("options") or {}).items() if v is not None}
         if options.get("split"):
             options["split"] = Path(options["split"])
+        options["subset"] = True  # only the predicted samples are needed
         try:
-            dataset = build_dataset(ds["format"], ds["root"], name=ds.get("name"), subset=True, **options)
+            dataset = build_dataset(ds["format"], ds["root"], name=ds.get("name"), **options)
         except (StereoError, OSError, TypeError):
             continue
         wanted = {p.image for p in data.predictions if p.benchmark == benchmark}
