@@ -75,8 +75,10 @@ def test_a_second_demo_trains_nothing(local_demo):
 @pytest.mark.slurm
 def test_quick_demo_through_slurm_equals_the_local_one(local_demo, slurm_cluster, tmp_path):
     results = tmp_path / "demo-slurm"
-    done = orchestrate("--results", str(results), "--executor", "slurm", "demo", "--quick", "--quiet", "--json",
-                       timeout=1500)
+    # the rank graph and the first two mixes (every Slurm job pays its own interpreter start: the whole graph
+    # through Slurm adds minutes on a 2-core machine without testing anything more)
+    done = orchestrate("--results", str(results), "--executor", "slurm", "demo", "--quick", "--up-to", "2",
+                       "--quiet", "--json", timeout=1500)
     assert done.returncode == 0, done.stderr[-3000:]
     status = orchestrate("--results", str(results), "status", "--json")
     nodes = json.loads(status.stdout)["nodes"]
@@ -88,8 +90,10 @@ def test_quick_demo_through_slurm_equals_the_local_one(local_demo, slurm_cluster
     assert set(job_ids) <= set(states) and {states[j] for j in job_ids} == {"COMPLETED"}
 
     def numbers(table):
-        return sorted((r["kind"], tuple(r["datasets"]), tuple(sorted(r["metrics"].items()))) for r in table["rows"])
-    assert numbers(export(results)) == numbers(export(local_demo))
+        return {(r["kind"], tuple(r["datasets"])): r["metrics"] for r in table["rows"]}
+    through_slurm, local = numbers(export(results)), numbers(export(local_demo))
+    assert sum(kind == "mix" for kind, _ in through_slurm) == 2 and len(through_slurm) == 1 + 11 + 2
+    assert through_slurm == {row: local[row] for row in through_slurm}   # same seeds, same numbers
 
 
 def test_the_qualitative_figure_finds_the_left_image_of_every_prediction(local_demo):
