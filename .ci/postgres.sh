@@ -7,6 +7,7 @@
 #
 # Knobs: PGCI_PORT (default 55432), PGCI_DIR (default /var/lib/stereo-pgci).
 set -euo pipefail
+export PATH="$PATH:/usr/local/sbin:/usr/sbin:/sbin"   # runuser, slurmctld, mariadbd live there
 PORT=${PGCI_PORT:-55432}
 DIR=${PGCI_DIR:-/var/lib/stereo-pgci}
 DATA=$DIR/data
