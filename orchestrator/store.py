@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 from sqlalchemy import (JSON, Boolean, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint, create_engine,
-                        event, func, or_, select, update, delete)
+                        delete, event, func, or_, select, text, update)
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import OperationalError, SQLAlchemyError
+from sqlalchemy.exc import DBAPIError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 from stereo.errors import StereoError
@@ -198,14 +198,17 @@ class Store:
         for attempt in range(5):  # another orchestrator may be creating the same store right now
             try:
                 return self._check_schema_once(create)
-            except OperationalError as exc:
-                if "already exists" not in str(exc) or attempt == 4:
+            except DBAPIError as exc:  # OperationalError (SQLite), IntegrityError/ProgrammingError (PostgreSQL)
+                racing = any(w in str(exc) for w in ("already exists", "duplicate key"))
+                if not racing or attempt == 4:
                     raise StoreError(f"cannot open store {self.url}: {exc.orig}") from None
                 time.sleep(0.2)
 
     def _create(self) -> None:
         """Tables and the schema version in one transaction (concurrent creators: the version row is added once)."""
         with self.engine.begin() as conn:
+            if conn.dialect.name == "postgresql":  # concurrent CREATE TABLEs collide in pg_type: one creator at a time
+                conn.execute(text("SELECT pg_advisory_xact_lock(5347415245)"))
             Base.metadata.create_all(conn)
             with Session(conn) as s:
                 self._insert_ignore(s, Meta.__table__, [{"key": "schema_version", "value": str(SCHEMA_VERSION)}])

@@ -212,7 +212,13 @@ def test_rank_through_slurm_reattaches_after_kill_and_equals_local(tmp_path, slu
     store = store_of(tmp_path / "slurm")
     nodes = store.nodes()
     assert len(nodes) == 4 and all(n.state == "done" for n in nodes)
-    jobs = slurm_jobs(tmp_path, since)
+    stored = {n.job_id for n in nodes}
+
+    def accounted():  # slurmdbd records a job's end a moment after the job has written its result
+        js = slurm_jobs(tmp_path, since)
+        done = {j["id"] for j in js if j["state"] == "COMPLETED"}
+        return js if stored <= done else None
+    jobs = wait_until(accounted, 30, "accounting to record every stored job as COMPLETED")
     by_name: dict[str, list] = {}
     for j in jobs:
         by_name.setdefault(j["name"], []).append(j)
@@ -239,7 +245,7 @@ def test_rank_through_slurm_reattaches_after_kill_and_equals_local(tmp_path, slu
 
 
 def test_scancel_of_a_training_requeues_it_and_it_resumes_from_its_checkpoint(tmp_path, slurm_cluster):
-    cfg = experiment(tmp_path, pre_iters=400)   # long enough to outlive KillWait after scancel
+    cfg = experiment(tmp_path, pre_iters=1500)   # long enough to outlive KillWait (5 s) after scancel
     run_dir = tmp_path / "results" / "runs" / pretrain_key(cfg)
     cancelled: list[str] = []
 
@@ -264,7 +270,7 @@ def test_scancel_of_a_training_requeues_it_and_it_resumes_from_its_checkpoint(tm
     assert cancelled, "the training ended before it could be cancelled"
     assert report.exit_code == 0, report.failed
     node = store.node(pretrain_key(cfg))
-    assert node.state == "done" and node.result["outputs"]["iters"] == 400
+    assert node.state == "done" and node.result["outputs"]["iters"] == 1500
     assert slurm.sacct_state(cancelled[0]) == "CANCELLED"
     new_id = slurm.read_job_id(run_dir)
     assert new_id != cancelled[0] and slurm.sacct_state(new_id) == "COMPLETED"
@@ -273,7 +279,7 @@ def test_scancel_of_a_training_requeues_it_and_it_resumes_from_its_checkpoint(tm
     starts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
     assert len(starts) == 2 and starts[0]["checkpoints"] == [] and "last.pt" in starts[1]["checkpoints"]
     log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
-    assert [r["iter"] for r in log] == list(range(1, 401))   # every iteration once: nothing trained twice
+    assert [r["iter"] for r in log] == list(range(1, 1501))   # every iteration once: nothing trained twice
     resumed_at = min(i for i, r in enumerate(log) if r["time"] > starts[1]["time"])
     assert resumed_at >= 10   # the first iterations were trained by the cancelled job, kept from its checkpoint
     assert "submitting again (1/3)" in (run_dir / "job.log").read_text()
@@ -283,7 +289,7 @@ def test_a_preempted_training_is_requeued_by_slurm_and_resumes(tmp_path, slurm_c
     """Real preemption: a job in the high-priority `urgent` partition takes every CPU; Slurm signals the training
     (submitit checkpoints it: `NodeRunner.checkpoint`) and requeues it under the same job id; it resumes from
     its last checkpoint."""
-    cfg = experiment(tmp_path, pre_iters=400)
+    cfg = experiment(tmp_path, pre_iters=1500)   # outlives the preemption's grace time on a quiet machine
     run_dir = tmp_path / "results" / "runs" / pretrain_key(cfg)
     preemptor: list[str] = []
 
@@ -304,12 +310,12 @@ def test_a_preempted_training_is_requeued_by_slurm_and_resumes(tmp_path, slurm_c
     assert preemptor, "the training ended before it could be preempted"
     assert report.exit_code == 0, report.failed
     node = store.node(pretrain_key(cfg))
-    assert node.state == "done" and node.result["outputs"]["iters"] == 400
+    assert node.state == "done" and node.result["outputs"]["iters"] == 1500
     assert slurm.read_job_id(run_dir) == node.job_id      # requeued by Slurm: the same job, not a new one
     starts = [json.loads(line) for line in (run_dir / "attempts.jsonl").read_text().splitlines()]
     assert len(starts) == 2 and "last.pt" in starts[1]["checkpoints"]
     log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
-    assert [r["iter"] for r in log] == list(range(1, 401))
+    assert [r["iter"] for r in log] == list(range(1, 1501))
     assert all(r["time"] < starts[1]["time"] for r in log[:10])   # trained before the preemption, kept
     out = subprocess.run(["sacct", "-n", "-D", "-X", "-P", "-j", node.job_id, "-o", "State"], capture_output=True,
                          text=True).stdout.split()
