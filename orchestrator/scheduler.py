@@ -25,6 +25,7 @@ from typing import Callable, Iterable
 from orchestrator.executors.base import Executor, Job, JobState, Task, read_result
 from orchestrator.plan import Plan, PlanNode, code_version, critical_path
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store
+from stereo.errors import StereoError
 
 
 @dataclass
@@ -71,7 +72,6 @@ def _owner_dead(owner: str | None) -> bool:
 def reset_nodes(store: Store, plan: Plan, patterns: Iterable[str], runs_dir: Path) -> list[str]:
     """`--rerun`: the nodes matching each pattern (key prefix, name, kind or label) and everything that depends
     on them go back to pending with their run folders removed. Returns the keys reset."""
-    from stereo.errors import StereoError
     chosen: set[str] = set()
     for pattern in patterns:
         found = plan.select(pattern)
@@ -447,6 +447,14 @@ def _terminate(signum, frame):
 def open_store(config, create: bool = True) -> Store:
     """The store the configuration (or --store / --results) names."""
     return Store(config.store, create=create)
+
+
+def stored_experiment(store: Store, config):
+    """The configuration's experiment row, for commands that only read results (status, export)."""
+    experiment = store.experiment(config.name)
+    if experiment is None:
+        raise StereoError(f"store {config.store} holds no experiment {config.name!r} (run `orchestrate rank`)")
+    return experiment
 
 
 def register_experiment(store: Store, config) -> int:

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import sys
 
-from stereo.errors import StereoError
 
 from orchestrator.cli.common import emit_json
 
@@ -85,13 +84,11 @@ def to_frame(table: dict):
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import open_store
+    from orchestrator.scheduler import open_store, stored_experiment
     config = load_config_from_args(args)
     store = open_store(config, create=False)
     try:
-        experiment = store.experiment(config.name)
-        if experiment is None:
-            raise StereoError(f"store {config.store} holds no experiment {config.name!r} (run `orchestrate rank`)")
+        experiment = stored_experiment(store, config)
         table = export_table(store, experiment)
     finally:
         store.close()

@@ -51,14 +51,11 @@ def node_rows(store, experiment_id: int) -> list[dict]:
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import format_seconds, open_store
-    from stereo.errors import StereoError
+    from orchestrator.scheduler import format_seconds, open_store, stored_experiment
     config = load_config_from_args(args)
     store = open_store(config, create=False)
     try:
-        exp = store.experiment(config.name)
-        if exp is None:
-            raise StereoError(f"store {config.store} holds no experiment {config.name!r} (run `orchestrate rank`)")
+        exp = stored_experiment(store, config)
         rows = node_rows(store, exp.id)
     finally:
         store.close()

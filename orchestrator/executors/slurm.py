@@ -588,18 +588,6 @@ def refuse_sqlite_on_network_fs(store_url: str, fstype: str | None = None, mount
                           f"use PostgreSQL: --store postgresql+psycopg://USER:PASSWORD@HOST/DB")
 
 
-def wait_for_state(job_id: str, states: set[str], timeout: float = 60.0) -> str:
-    """Poll until the Slurm job reaches one of `states` (for tests and scripts)."""
-    deadline = time.monotonic() + timeout
-    state = "UNKNOWN"
-    while time.monotonic() < deadline:
-        state = sacct_state(job_id)
-        if state.split("+")[0] in states:
-            return state
-        time.sleep(0.5)
-    raise TimeoutError(f"Slurm job {job_id} not in {states} after {timeout} s (now {state})")
-
-
 def node_slurm_states(nodes: Iterable[tuple[str, str | None, str | None]]) -> dict[str, dict]:
     """For `status`: {node key: {"job_id", "state"}} of nodes given as (key, stored job id, run folder), with
     the newest job id of each run folder and its Slurm state, in one query. Nodes without a Slurm job are absent."""
