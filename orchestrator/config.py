@@ -53,6 +53,7 @@ class DatasetConfig:
     benchmark: str | None = None
     metric: str | None = None
     synth: Mapping[str, Any] | None = None                     # a pseudo-stereo source synthesised by a plan node
+    fingerprint: str = "stat"                                  # stat (path, size, mtime) | content (file bytes)
     line: int | None = None
 
     def build(self, **option_fields):
@@ -173,6 +174,8 @@ class ExperimentConfig:
     description: str = ""
     path: Path | None = None
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    # dataset fingerprints taken while this configuration is in use, by dataset identity (orchestrator.plan)
+    fingerprints: dict = field(default_factory=dict, repr=False, compare=False)
 
     def all_datasets(self) -> list[DatasetConfig]:
         out = [self.pretrain.dataset] if self.pretrain.dataset else []
@@ -315,7 +318,9 @@ class _Reader:
         return tuple(parts)
 
 
-_DATASET_KEYS = ("name", "label", "format", "root", "options", "metadata", "benchmark", "metric", "synth")
+_DATASET_KEYS = ("name", "label", "format", "root", "options", "metadata", "benchmark", "metric", "synth",
+                 "fingerprint")
+FINGERPRINT_MODES = ("stat", "content")
 
 
 def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
@@ -370,8 +375,13 @@ def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
             r.fail(path + ("metric",), f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     if root is None:
         root = r.base_dir / "data" / "pseudo" / name
+    mode = r.string(v.get("fingerprint") or "stat", path + ("fingerprint",))
+    if mode not in FINGERPRINT_MODES:
+        r.fail(path + ("fingerprint",), f"expected {' or '.join(FINGERPRINT_MODES)}, got {mode!r} (content: hash "
+                                        f"every file's bytes, for file systems that do not keep mtimes)")
     return DatasetConfig(name=name, label=label, format=fmt, root=root, options=options, metadata=dict(metadata),
-                         benchmark=bench, metric=metric, synth=dict(synth) if synth else None, line=r.line(path))
+                         benchmark=bench, metric=metric, synth=dict(synth) if synth else None, fingerprint=mode,
+                         line=r.line(path))
 
 
 _SCHEDULE_KEYS = ("iters", "batch_size", "lr", "crop", "checkpoint_every", "args")
@@ -426,6 +436,23 @@ def _executor(r: _Reader, value, path) -> ExecutorConfig:
         slurm=dict(r.typed(v.get("slurm") or {}, path + ("slurm",), dict, "a mapping")))
 
 
+def _unique_names(r: _Reader, pretrain: PretrainConfig, train, benchmarks) -> None:
+    """Names and labels are unique across pretrain, train and benchmarks (case-insensitive): a name picks one
+    dataset everywhere (`--set train.X...`, mixes built from a ranking), so a training set named like the
+    pretraining set would otherwise be silently replaced by it."""
+    entries = ([(("pretrain", "dataset"), pretrain.dataset)] if pretrain.dataset else []) + \
+        [(("train", i), d) for i, d in enumerate(train)] + [(("benchmarks", i), d) for i, d in enumerate(benchmarks)]
+    seen: dict[str, tuple] = {}
+    for where, ds in entries:
+        for ident in {ds.name.lower(), ds.label.lower()}:
+            if ident in seen and seen[ident] != where:
+                first = seen[ident]
+                r.fail(where + ("name",), f"dataset name or label {ident!r} is already used by {_fmt(first)} "
+                                          f"(line {r.line(first)}); names are unique across pretrain, train "
+                                          f"and benchmarks")
+            seen[ident] = where
+
+
 _TOP_KEYS = ("experiment", "description", "model", "pretrain", "train", "benchmarks", "schedule", "protocol", "seed",
              "revision", "executor", "evaluation", "store", "results")
 
@@ -453,13 +480,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
         r.fail(("train",), "no training datasets")
     if not benchmarks:
         r.fail(("benchmarks",), "no benchmarks")
-    seen: dict[str, tuple] = {}
-    for kind, items in (("train", train), ("benchmarks", benchmarks)):
-        for i, ds in enumerate(items):
-            for ident in {ds.name.lower(), ds.label.lower()}:
-                if ident in seen and seen[ident] != (kind, i):
-                    r.fail((kind, i, "name"), f"dataset name or label {ident!r} used twice")
-                seen[ident] = (kind, i)
+    _unique_names(r, pretrain, train, benchmarks)
     bench_ids = [b.benchmark for b in benchmarks]
     if len(set(bench_ids)) != len(bench_ids):
         r.fail(("benchmarks",), f"a benchmark is listed twice: {bench_ids}")

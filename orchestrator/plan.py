@@ -111,15 +111,45 @@ def code_version() -> tuple[str | None, bool | None]:
 
 
 def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()[:20]
+    from stereo.datasets.base import file_sha256
+    return file_sha256(path)[:20]
+
+
+def dataset_identity(ds: DatasetConfig) -> str:
+    """What locates a dataset's files (format, root, options, synth block, fingerprint mode) as one string: the
+    planner's cache key. Two configured names for the same files share it; one name for other files does not."""
+    return json.dumps({"format": ds.format, "root": str(Path(ds.root).resolve()), "options": dict(ds.options),
+                       "synth": dict(ds.synth) if ds.synth else None, "fingerprint": ds.fingerprint},
+                      sort_keys=True, default=str)
+
+
+def dataset_fingerprint(config: ExperimentConfig, ds: DatasetConfig) -> str:
+    """The dataset's file-list fingerprint, taken once per loaded configuration: a command loads its
+    configuration once and fingerprints each dataset once, however many plans it builds (`mix` plans rank and
+    mix); loading the configuration again (a new command) looks at the files afresh."""
+    cache = config.fingerprints
+    ident = dataset_identity(ds)
+    if ident not in cache:
+        cache[ident] = ds.build().fingerprint(ds.fingerprint)
+    return cache[ident]
+
+
+@functools.lru_cache(maxsize=1)
+def runtime_fields() -> tuple[str, ...]:
+    """Training options that do not change the trained weights (loader workers, log and checkpoint cadence,
+    TensorBoard, device, compile): left out of every key, so turning them on or off retrains nothing."""
+    from stereo.train import TrainConfig
+    return tuple(TrainConfig.RUNTIME_FIELDS)
+
+
+def schedule_identity(schedule: dict) -> dict:
+    """A schedule's result-deciding part (its spec without `runtime_fields`)."""
+    skip = set(runtime_fields())
+    return {k: v for k, v in schedule.items() if k not in skip}
 
 
 class Planner:
-    """Builds the nodes of one experiment. Fingerprints are computed once per dataset per planner."""
+    """Builds the nodes of one experiment. Dataset identities are cached by `dataset_identity`, never by name."""
 
     def __init__(self, config: ExperimentConfig):
         self.config = config
@@ -131,31 +161,33 @@ class Planner:
         """The node that writes a pseudo-stereo source (a dataset with a `synth:` block), or None."""
         if not ds.synth:
             return None
-        if ds.name not in self._synth:
+        ident = dataset_identity(ds)
+        if ident not in self._synth:
             from stereo.pseudo.synth import NON_RESULT_KEYS, collection_fingerprint
             options = {k: v for k, v in ds.synth.items() if k not in NON_RESULT_KEYS}
             inputs = {"kind": "synth", "synth": options, "format": ds.format, "revision": self.config.revision,
                       "collection": collection_fingerprint(ds.synth["images_dir"], ds.synth.get("depth_dir"))}
             key = content_key(inputs)
-            self._synth[ds.name] = PlanNode(
+            self._synth[ident] = PlanNode(
                 key=key, kind="synth", name=f"synth:{ds.label}", deps=[], role="synth", label=ds.label,
                 datasets=[ds.name], spec={"kind": "synth", "dataset": ds.to_spec(), "synth": dict(ds.synth)},
                 cost=0.05 * self.config.schedule("finetune").iters, gpus=0)
-        return self._synth[ds.name]
+        return self._synth[ident]
 
     def identity(self, ds: DatasetConfig) -> dict:
         """What of a dataset decides a result: format, options and the fingerprint of its file list (not the
-        root: moving identical files elsewhere keeps every key)."""
-        if ds.name not in self._identity:
+        root: moving identical files elsewhere keeps every key; not the name or label)."""
+        ident_key = dataset_identity(ds)
+        if ident_key not in self._identity:
             options = {k: v for k, v in ds.options.items() if k != "split"}
             synth = self.synth_node(ds)
             if synth is not None:
                 ident = {"format": ds.format, "options": options, "synth": synth.key}
             else:
                 self.config.check_roots([ds])
-                ident = {"format": ds.format, "options": options, "fingerprint": ds.build().fingerprint()}
-            self._identity[ds.name] = ident
-        return self._identity[ds.name]
+                ident = {"format": ds.format, "options": options, "fingerprint": dataset_fingerprint(self.config, ds)}
+            self._identity[ident_key] = ident
+        return self._identity[ident_key]
 
     # ---------------------------------------------------------------------------------------- model nodes
     def _training(self, kind: str, name: str, datasets: Sequence[DatasetConfig], init: PlanNode | None,
@@ -165,7 +197,8 @@ class Planner:
         sched = cfg.schedule(schedule or kind)
         synths = [s for s in (self.synth_node(d) for d in datasets) if s is not None]
         inputs = {"kind": kind, "model": cfg.model.to_spec(), "init": init.key if init else None,
-                  "datasets": [self.identity(d) for d in datasets], "schedule": sched.to_spec(), "seed": cfg.seed,
+                  "datasets": [self.identity(d) for d in datasets], "schedule": schedule_identity(sched.to_spec()),
+                  "seed": cfg.seed,
                   "revision": cfg.revision}
         deps = ([init.key] if init else []) + [s.key for s in synths]
         spec = {"kind": kind, "model": cfg.model.to_spec(), "init": init.key if init else None,

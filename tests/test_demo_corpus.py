@@ -107,6 +107,7 @@ def test_statistics_follow_the_paper_table_scaled(corpus):
 def test_rebuild_reuses_what_is_complete(corpus, tmp_path):
     root, first = corpus
     fingerprints = {s["name"]: _build(s).fingerprint() for s in first["train"]}
+    contents = {s["name"]: _build(s).fingerprint("content") for s in first["train"]}
     mtimes = {p: p.stat().st_mtime_ns for p in root.rglob("*.png")}
     rendered = []
     again = build_demo_corpus(root, quick=True, progress=lambda it, total, desc: rendered.append(desc) or it)
@@ -118,7 +119,11 @@ def test_rebuild_reuses_what_is_complete(corpus, tmp_path):
     build_demo_corpus(root, quick=True, progress=lambda it, total, desc: rendered.append(desc) or it)
     assert rendered == [f"render {target['name']}"]
     assert not list(root.glob("quick/*.partial-*"))
-    assert {s["name"]: _build(s).fingerprint() for s in first["train"]} == fingerprints
+    # the re-rendered set holds the same bytes in new files: its content fingerprint stays, its stat one (mtimes)
+    # moves; every other set keeps both
+    assert {s["name"]: _build(s).fingerprint("content") for s in first["train"]} == contents
+    now = {s["name"]: _build(s).fingerprint() for s in first["train"]}
+    assert {name for name in now if now[name] != fingerprints[name]} == {target["name"]}
     changed = {p for p, t in mtimes.items() if p.exists() and p.stat().st_mtime_ns != t}
     assert changed and all(target["name"] in str(p) for p in changed)
 

@@ -31,8 +31,13 @@ def _by_name(store: Store) -> dict:
 def test_a_failing_node_is_stored_others_complete_exit_1_then_retry(tmp_path, capsys):
     cfg = tiny_experiment(tmp_path, benchmarks=(("bench1", "eth3d"),))
     bad = tmp_path / "data" / "beta" / "0_d.pfm"
-    good = bad.read_bytes()
-    bad.write_bytes(b"X" * len(good))           # same size: same fingerprint, but undecodable
+    good, stamp = bad.read_bytes(), bad.stat()
+
+    def overwrite(data: bytes) -> None:          # same size, mtime put back: same fingerprint, other bytes
+        bad.write_bytes(data)
+        os.utime(bad, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+
+    overwrite(b"X" * len(good))                  # undecodable
     assert main(["--config", str(cfg), "rank", "--quiet", "--json"]) == 1
     out = json.loads(capsys.readouterr().out)
     assert [e["dataset"] for e in out["entries"]] == ["alpha"]
@@ -42,7 +47,7 @@ def test_a_failing_node_is_stored_others_complete_exit_1_then_retry(tmp_path, ca
     assert nodes["eval:BET@eth3d"].state == "pending"            # waits on the failure, never ran
     assert all(nodes[n].state == DONE for n in ("pretrain:SF", "finetune:ALP", "eval:ALP@eth3d", "eval:SF@eth3d"))
     assert main(["--config", str(cfg), "rank", "--quiet"]) == 1   # failed stays failed unless asked
-    bad.write_bytes(good)
+    overwrite(good)
     assert main(["--config", str(cfg), "rank", "--quiet", "--retry-failed", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [e["dataset"] for e in out["entries"]] == sorted(["alpha", "beta"], key=lambda d: [

@@ -129,6 +129,30 @@ def check_sample(sample: Sample, where: str) -> Sample:
     return sample
 
 
+FINGERPRINT_MODES = ("stat", "content")
+
+
+def _file_token(path: Path, root: Path, mode: str) -> str:
+    """One file's part of a dataset fingerprint: relative path, size, and mtime (ns) or a content hash."""
+    try:
+        rel = os.path.relpath(path, root)
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return f"\0{path}\0-1"
+    if mode == "stat":
+        return f"\0{rel}\0{st.st_size}\0{st.st_mtime_ns}"
+    return f"\0{rel}\0{st.st_size}\0{file_sha256(path)}"
+
+
+def file_sha256(path) -> str:
+    """The sha256 of a file's bytes (hex), read in 1 MiB chunks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
 class StereoDataset:
     """The one loader: a family's sample-file list, decoded on demand (a `torch.utils.data.Dataset`).
 
@@ -178,19 +202,18 @@ class StereoDataset:
         """A view of the same files with another transform (no rediscovery)."""
         return StereoDataset(self.family, self.root, self.files, self.options, self.name, transform, seed)
 
-    def fingerprint(self) -> str:
-        """Hash of the file list (paths relative to root, and sizes): changes when the data changes.
+    def fingerprint(self, mode: str = "stat") -> str:
+        """Hash of the file list: every file's path relative to root, size and modification time (ns), so an edit
+        in place that keeps the byte size still changes it; `mode="content"` hashes the files' bytes instead of
+        the mtimes (for file systems that do not keep them). One `stat` per file in the default mode.
 
-        Used in the orchestrator's content keys; moving a dataset to another root with the same files keeps it.
+        Used in the orchestrator's content keys; moving a dataset to another root (keeping mtimes) keeps it.
         """
-        h = hashlib.sha256(self.family.id.encode())
+        if mode not in FINGERPRINT_MODES:
+            raise DatasetError(self.name, f"unknown fingerprint mode {mode!r}; known: {', '.join(FINGERPRINT_MODES)}")
+        h = hashlib.sha256(f"{self.family.id}\0{mode}".encode())
         for files in self.files:
             h.update(files.name.encode())
             for path in files.paths():
-                try:
-                    rel = os.path.relpath(path, self.root)
-                    size = path.stat().st_size
-                except (OSError, ValueError):
-                    rel, size = str(path), -1
-                h.update(f"\0{rel}\0{size}".encode())
+                h.update(_file_token(path, self.root, mode).encode())
         return h.hexdigest()[:16]

@@ -109,12 +109,12 @@ class MixedDataset:
             counts += np.bincount(np.searchsorted(edges, picks, side="right"), minlength=len(counts))[:len(counts)]
         return counts
 
-    def fingerprint(self) -> str:
+    def fingerprint(self, mode: str = "stat") -> str:
         """Hash of the children's fingerprints in order (and the shares when weighted): content only, like
         `StereoDataset.fingerprint`, so renaming a dataset in the configuration keeps the mix's key."""
         h = hashlib.sha256(b"weighted" if self.shares is not None else b"concat")
         for child in self.datasets:
-            h.update(f"\0{child.fingerprint()}".encode())
+            h.update(f"\0{child.fingerprint(mode)}".encode())
         if self.shares is not None:
             h.update(("\0" + ",".join(f"{s:.12g}" for s in self.shares)).encode())
         return h.hexdigest()[:16]

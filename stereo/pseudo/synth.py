@@ -351,15 +351,17 @@ NON_RESULT_KEYS = ("workers",)
 
 
 def collection_fingerprint(images_dir, depth_dir=None) -> str:
-    """Hash of the input collection (image names and sizes, depth file names and sizes): with the result-deciding
+    """Hash of the input collection (image and depth file names, sizes and modification times): with the result-deciding
     synth options, what a plan node's key needs so that changed inputs re-synthesise."""
     h = hashlib.sha256()
     for name, path in list_images(images_dir):
-        h.update(f"i\0{name}\0{path.suffix}\0{path.stat().st_size}\0".encode())
+        st = path.stat()
+        h.update(f"i\0{name}\0{path.suffix}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
     if depth_dir is not None and Path(depth_dir).is_dir():
         root = Path(depth_dir)
         for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
-            h.update(f"d\0{path.relative_to(root).as_posix()}\0{path.stat().st_size}\0".encode())
+            st = path.stat()
+            h.update(f"d\0{path.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
     return h.hexdigest()[:16]
 
 

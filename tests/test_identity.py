@@ -1,0 +1,156 @@
+"""Node identity: a key holds exactly what decides a node's result (docs/ARCHITECTURE.md, "What is in a key").
+
+One table row per configuration field: the field is changed through `--set`, the run graph is planned again,
+and each node kind's keys are compared with the unchanged plan's. Fingerprints see edits in place, and one
+command fingerprints each dataset once.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+
+from orchestrator.cli import main
+from orchestrator.config import load_config
+from orchestrator.plan import KINDS, Planner
+from stereo.datasets.base import StereoDataset
+from test_pseudo_orchestrated import experiment_with_pseudo_source
+
+TRAININGS = {"pretrain", "finetune", "mix"}
+BELOW_PRETRAIN = {"pretrain", "finetune", "mix", "evaluate"}
+RUNTIME = ("workers=3", "log_every=7", "tensorboard=true", "device=cpu", "compile=true")
+
+# (field changed, --set assignments, node kinds whose keys change)
+TABLE = [
+    ("model.name", ["model.name=gwcnet"], BELOW_PRETRAIN),
+    ("model.args", ["model.args.max_disp=96"], BELOW_PRETRAIN),
+    ("seed", ["seed=1"], BELOW_PRETRAIN),
+    ("revision", ["revision=1"], set(KINDS)),
+    ("protocol", ["protocol=igev"], {"evaluate"}),
+    ("schedule.pretrain.iters", ["schedule.pretrain.iters=3"], BELOW_PRETRAIN),
+    ("schedule.finetune.iters", ["schedule.finetune.iters=3"], {"finetune", "evaluate"}),
+    ("schedule.mix.iters", ["schedule.mix.iters=3"], {"mix", "evaluate"}),
+    ("schedule.finetune.batch_size", ["schedule.finetune.batch_size=2"], {"finetune", "evaluate"}),
+    ("schedule.finetune.lr", ["schedule.finetune.lr=0.0001"], {"finetune", "evaluate"}),
+    ("schedule.finetune.crop", ["schedule.finetune.crop=[32, 32]"], {"finetune", "evaluate"}),
+    ("schedule.finetune.args.max_disp", ["schedule.finetune.args.max_disp=96"], {"finetune", "evaluate"}),
+    ("schedule.mix.args.amp", ["schedule.mix.args.amp=bf16"], {"mix", "evaluate"}),
+    ("pretrain.dataset.options", ["pretrain.dataset.options.scale=2.0"], BELOW_PRETRAIN),
+    ("train[].options", ["train.alpha.options.scale=2.0"], {"finetune", "mix", "evaluate"}),
+    ("train[].fingerprint", ["train.alpha.fingerprint=content"], {"finetune", "mix", "evaluate"}),
+    ("benchmarks[].options", ["benchmarks.bench1.options.scale=2.0"], {"evaluate"}),
+    ("train[].synth (result option)", ["train.mono.synth.seed=4"], {"synth", "finetune", "mix", "evaluate"}),
+    # runtime-only or descriptive: no key changes
+    ("schedule.*.checkpoint_every", [f"schedule.{k}.checkpoint_every=5" for k in TRAININGS], set()),
+    *[(f"schedule.*.args.{a.split('=')[0]}", [f"schedule.{k}.args.{a}" for k in TRAININGS], set()) for a in RUNTIME],
+    ("train[].synth.workers", ["train.mono.synth.workers=2"], set()),
+    ("benchmarks[].metric", ["benchmarks.bench1.metric=epe"], set()),
+    ("train[].label", ["train.alpha.label=ALPHA2"], set()),
+    ("train[].name", ["train.alpha.name=alpha2"], set()),
+    ("train[].metadata", ["train.alpha.metadata={venue: X}"], set()),
+    ("experiment", ["experiment=renamed"], set()),
+    ("description", ["description=another"], set()),
+    ("executor", ["executor.slots=1", "executor.threads=2", "executor.lease_seconds=9", "executor.gpus=1"], set()),
+    ("evaluation.save_predictions", ["evaluation.save_predictions=true"], set()),
+    ("results", ["results=elsewhere"], set()),
+]
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    return experiment_with_pseudo_source(tmp_path_factory.mktemp("identity"))
+
+
+def keys_by_kind(path: Path, overrides=()) -> dict[str, set[str]]:
+    """Every node key of the rank plan and of MIX_1..MIX_2, grouped by node kind."""
+    config = load_config(path, overrides)
+    planner = Planner(config)
+    plan, _, _ = planner.rank_plan()
+    mixes, _ = planner.mix_plan([ds.name for ds in config.train], 2, ranking_id=None)
+    plan.extend(mixes)
+    out: dict[str, set[str]] = {kind: set() for kind in KINDS}
+    for node in plan:
+        out[node.kind].add(node.key)
+    return out
+
+
+@pytest.fixture(scope="module")
+def base_keys(experiment):
+    keys = keys_by_kind(experiment)
+    assert all(keys[kind] for kind in KINDS)
+    return keys
+
+
+@pytest.mark.parametrize("field, overrides, changes", TABLE, ids=[row[0] for row in TABLE])
+def test_a_key_changes_exactly_with_what_decides_the_result(experiment, base_keys, field, overrides, changes):
+    keys = keys_by_kind(experiment, overrides)
+    changed = {kind for kind in KINDS if keys[kind] != base_keys[kind]}
+    assert changed == changes, field
+
+
+def test_every_training_option_is_either_in_the_key_or_runtime_only():
+    """The table covers each runtime-only field of `stereo.train.TrainConfig` (a new one must be added)."""
+    from stereo.train import TrainConfig
+    covered = {row[0].rsplit(".", 1)[-1] for row in TABLE if not row[2]}
+    assert set(TrainConfig.RUNTIME_FIELDS) <= covered
+
+
+def test_editing_a_file_in_place_changes_the_fingerprint(tmp_path):
+    """Same byte size, new bytes: the mtime shows it; with `fingerprint: content` the bytes show it even when
+    the mtime is put back (file systems that do not keep mtimes)."""
+    from orchestrator_data import tiny_experiment
+    path = tiny_experiment(tmp_path, train=("alpha",))
+    gt = tmp_path / "data" / "alpha" / "0_d.pfm"
+    stamp = os.stat(gt)
+
+    def finetune_key(*overrides):
+        _, _, singles = Planner(load_config(path, overrides)).rank_plan()
+        return singles["alpha"].key
+
+    before, before_content = finetune_key(), finetune_key("train.alpha.fingerprint=content")
+    data = bytearray(gt.read_bytes())
+    data[-1] ^= 0xFF
+    gt.write_bytes(bytes(data))
+    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns + 1_000_000))
+    assert os.path.getsize(gt) == stamp.st_size
+    assert finetune_key() != before
+    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))       # the mtime put back: only content sees it
+    assert finetune_key() == before
+    assert finetune_key("train.alpha.fingerprint=content") != before_content
+
+
+def test_one_command_fingerprints_each_dataset_once(experiment, monkeypatch):
+    """rank and mix plans of one configuration, with a benchmark that is the same files as a training set
+    under another name: each distinct dataset is fingerprinted once."""
+    raw = yaml.safe_load(experiment.read_text())
+    twin = dict(raw["train"][0], name="alpha-twin", label="ATW", benchmark="kitti15")
+    calls: list[str] = []
+    real = StereoDataset.fingerprint
+
+    def counting(self, mode="stat"):
+        calls.append(str(self.root))
+        return real(self, mode)
+
+    monkeypatch.setattr(StereoDataset, "fingerprint", counting)
+    path = experiment.parent / "twin.yaml"
+    path.write_text(yaml.safe_dump(dict(raw, benchmarks=raw["benchmarks"] + [twin]), sort_keys=False))
+    config = load_config(path)
+    for _ in range(2):
+        planner = Planner(config)
+        planner.rank_plan()
+        planner.mix_plan(["alpha", "mono"], 2, ranking_id=None)
+    roots = [str(d.root) for d in config.all_datasets() if not d.synth]
+    assert len(set(roots)) == len(roots) - 1                       # alpha and alpha-twin share their files
+    assert sorted(calls) == sorted(set(roots))
+
+
+def test_a_training_set_named_like_the_pretraining_set_is_refused(tmp_path, capsys):
+    from orchestrator_data import tiny_experiment
+    path = tiny_experiment(tmp_path, train=("alpha", "beta"))
+    rc = main(["--config", str(path), "--set", "train.beta.name=pre", "rank"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "train[1].name" in err and "'pre' is already used by pretrain.dataset" in err
+    assert not (tmp_path / "results" / "experiments.db").exists()
