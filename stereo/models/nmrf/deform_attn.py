@@ -1,0 +1,80 @@
+"""Multi-scale deformable attention (Zhu et al., Deformable DETR) on `grid_sample`.
+
+Each query attends to `n_points` locations per head and level, placed at learned offsets around its reference
+point, and mixes the bilinearly sampled values with softmax weights. Sampling is `grid_sample` (bilinear, zero
+padding, align_corners=False) on every device: the semantics of the CUDA kernel upstream compiles, which we do not
+need.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def deformable_sample(value: torch.Tensor, shapes: list[tuple[int, int]], locations: torch.Tensor,
+                      weights: torch.Tensor) -> torch.Tensor:
+    """value [N, ΣHW, M, D]; locations [N, Lq, M, L, P, 2] in [0, 1] (x, y); weights [N, Lq, M, L, P]
+    → [N, Lq, M·D]."""
+    N, _, M, D = value.shape
+    _, Lq, _, L, P, _ = locations.shape
+    grids = 2 * locations - 1
+    per_level = value.split([h * w for h, w in shapes], dim=1)
+    sampled = []
+    for level, (h, w) in enumerate(shapes):
+        v = per_level[level].flatten(2).transpose(1, 2).reshape(N * M, D, h, w)
+        g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)           # [N·M, Lq, P, 2]
+        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
+    w = weights.transpose(1, 2).reshape(N * M, 1, Lq, L * P)
+    out = (torch.stack(sampled, dim=-2).flatten(-2) * w).sum(-1).view(N, M * D, Lq)
+    return out.transpose(1, 2).contiguous()
+
+
+class MSDeformAttn(nn.Module):
+    """Deformable attention over `n_levels` feature maps; `ratio` shrinks the value width (d_model·ratio)."""
+
+    def __init__(self, d_model: int = 256, n_levels: int = 4, n_heads: int = 8, n_points: int = 4,
+                 ratio: float = 1.0):
+        super().__init__()
+        if d_model % n_heads:
+            raise ValueError(f"d_model {d_model} must be divisible by n_heads {n_heads}")
+        self.d_model, self.n_levels, self.n_heads, self.n_points, self.ratio = d_model, n_levels, n_heads, n_points, ratio
+        self.value_dim = int(d_model * ratio)
+        self.sampling_offsets = nn.Linear(d_model, n_heads * n_levels * n_points * 2)
+        self.attention_weights = nn.Linear(d_model, n_heads * n_levels * n_points)
+        self.value_proj = nn.Linear(d_model, self.value_dim)
+        self.output_proj = nn.Linear(self.value_dim, d_model)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Zero offsets' weights; biases point head h at angle 2πh/heads, point i at distance i+1; uniform
+        attention; Xavier value/output projections."""
+        nn.init.zeros_(self.sampling_offsets.weight)
+        angles = torch.arange(self.n_heads, dtype=torch.float32) * (2.0 * math.pi / self.n_heads)
+        grid = torch.stack([angles.cos(), angles.sin()], -1)
+        grid = (grid / grid.abs().max(-1, keepdim=True)[0]).view(self.n_heads, 1, 1, 2)
+        grid = grid.repeat(1, self.n_levels, self.n_points, 1)
+        grid = grid * torch.arange(1, self.n_points + 1, dtype=torch.float32).view(1, 1, -1, 1)
+        with torch.no_grad():
+            self.sampling_offsets.bias.copy_(grid.view(-1))
+        nn.init.zeros_(self.attention_weights.weight)
+        nn.init.zeros_(self.attention_weights.bias)
+        nn.init.xavier_uniform_(self.value_proj.weight)
+        nn.init.zeros_(self.value_proj.bias)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def forward(self, query: torch.Tensor, reference_points: torch.Tensor, value_in: torch.Tensor,
+                shapes: list[tuple[int, int]]) -> torch.Tensor:
+        """query [N, Lq, C]; reference_points [N or 1, Lq, L, 2] (x, y in [0, 1]); value_in [N, ΣHW, C];
+        shapes: (H, W) per level."""
+        N, Lq, _ = query.shape
+        value = self.value_proj(value_in).view(N, value_in.shape[1], self.n_heads, self.value_dim // self.n_heads)
+        offsets = self.sampling_offsets(query).view(N, Lq, self.n_heads, self.n_levels, self.n_points, 2)
+        weights = self.attention_weights(query).view(N, Lq, self.n_heads, self.n_levels * self.n_points)
+        weights = F.softmax(weights, -1).view(N, Lq, self.n_heads, self.n_levels, self.n_points)
+        normalizer = torch.tensor([[w, h] for h, w in shapes], dtype=query.dtype, device=query.device)
+        locations = reference_points[:, :, None, :, None, :] + offsets / normalizer[None, None, None, :, None, :]
+        return self.output_proj(deformable_sample(value, shapes, locations, weights))
