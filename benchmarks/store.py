@@ -3,7 +3,7 @@
 1. A SQLite store is filled through the Store API with an experiment of N model rows (singles and mixes), each
    evaluated on the four benchmarks with 20 per-image rows (N + 4N nodes in all, default 10,000), and the
    export (query + pandas CSV) is timed in this process and as `orchestrate export` (a fresh process).
-2. A small real experiment (the tests' tiny list datasets, lightstereo-s, 2 iterations) is run once by `rank`,
+2. A small real experiment (the tests' tiny list datasets, corr2d-s, 2 iterations) is run once by `rank`,
    then the second `rank` (everything stored: plans, fingerprints, no node runs) is timed as a fresh process.
 
     python benchmarks/store.py [--nodes 10000]

@@ -28,7 +28,7 @@ def trivial_tasks(base: Path, n: int, tag: str):
     if not ckpt.exists():
         torch.save({"model_state": {}}, ckpt)
     return [Task(key=f"{tag}{i:04d}{'0' * 12}", kind="pretrain", name=f"trivial:{i}",
-                 spec={"kind": "pretrain", "model": {"name": "lightstereo-s"}, "checkpoint": str(ckpt)},
+                 spec={"kind": "pretrain", "model": {"name": "corr2d-s"}, "checkpoint": str(ckpt)},
                  run_dir=base / tag / f"{i:04d}", gpus=0) for i in range(n)]
 
 

@@ -4,7 +4,7 @@ backward, clipping by value, AdamW) at 352×640.
 CPU: batch 2, eager and with torch.compile. CUDA (when present): also batch 16 in bf16 autocast, channels-last.
 Run by hand; the machine's load average is printed because shared CPUs make the figures noisy.
 
-    python benchmarks/train_step.py [--models lightstereo-s,gwcnet] [--iters 3] [--warmup 1] [--no-compile]
+    python benchmarks/train_step.py [--models corr2d-s,gwcnet] [--iters 3] [--warmup 1] [--no-compile]
 """
 from __future__ import annotations
 

@@ -145,7 +145,9 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
         _torch_threads()
         from stereo.models import create_model, load_model
         if trained.get("checkpoint"):
-            predictor = load_model(trained["checkpoint"])
+            # the configured model, never one named in the file (a checkpoint is data)
+            predictor = load_model(trained["checkpoint"], model_name=_model_name(model_spec),
+                                   model_args=dict(model_spec.get("args") or {}))
         else:
             predictor = create_model(_model_name(model_spec), **(model_spec.get("args") or {}))
         import torch

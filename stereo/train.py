@@ -32,9 +32,9 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from stereo import distributed
-from stereo.errors import ModelError, TrainingError
+from stereo.errors import TrainingError
 from stereo.memory import init_loader_worker, keep_freed_memory
-from stereo.models import canonical_name, create_model, load_checkpoint, load_weights
+from stereo.models import canonical_name, create_model, load_checkpoint, load_into, load_weights
 from stereo.models.checkpoint import atomic_torch_save, model_state
 from stereo.models.loss import sequence_loss
 from stereo.transforms import collate
@@ -47,7 +47,7 @@ AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 class TrainConfig:
     """One training run as plain data. Defaults: the paper's fine-tuning recipe (protocol.md)."""
 
-    model: str = "lightstereo-s"
+    model: str = "corr2d-s"
     model_args: dict[str, Any] = field(default_factory=dict)
     iters: int = 31250
     batch_size: int = 16                       # global, split over DDP ranks
@@ -321,10 +321,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
 
     model = _build_model(config)
     if ckpt is None and config.init:
-        init = load_checkpoint(config.init)
-        if init["model_name"] != config.model:
-            raise ModelError(f"init checkpoint {config.init} holds model {init['model_name']!r}, not {config.model!r}")
-        load_weights(model, init["model_state"], source=f"init checkpoint {config.init}")
+        load_into(model, config.init, config.model, role="init checkpoint")  # any layout; builds nothing it names
     if ckpt is not None:
         load_weights(model, ckpt["model_state"], source=f"checkpoint {resume_path}")
     model.to(device)

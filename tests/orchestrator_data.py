@@ -36,7 +36,7 @@ def write_list_dataset(root: Path, n: int = 3, size=(64, 96), disparity: int = 4
 
 
 def tiny_experiment(base: Path, *, train=("alpha", "beta"), benchmarks=(("bench1", "eth3d"), ("bench2", "middlebury")),
-                    model="lightstereo-s", iters=2, mix_iters=2, checkpoint_every=1, slots=2, lease=3.0,
+                    model="corr2d-s", iters=2, mix_iters=2, checkpoint_every=1, slots=2, lease=3.0,
                     samples=3, name="tiny", extra: dict | None = None) -> Path:
     """Write datasets (once) and a configuration for a small experiment under `base`; returns the YAML path."""
     data = base / "data"

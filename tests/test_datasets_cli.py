@@ -127,7 +127,7 @@ def test_param_option_picks_the_dynamicreplica_variant(tmp_path, capsys):
 def test_configured_dataset_by_name(shared_data, tmp_path, capsys):
     config = tmp_path / "experiments.yaml"
     config.write_text(f"""experiment: t
-model: {{name: lightstereo-l}}
+model: {{name: corr2d-l}}
 pretrain:
   dataset: {{name: SF, format: sceneflow, root: {shared_data / 'SceneFlow'}}}
 train:

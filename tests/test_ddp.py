@@ -15,7 +15,7 @@ from train_toys import one_torch_thread, shift_and_gain, synthetic_dataset  # no
 
 def config() -> TrainConfig:
     # GroupNorm: batch statistics must not depend on how the batch is split over ranks
-    return TrainConfig(model="lightstereo-s", model_args=dict(max_disp=16, stem=8, feat=16, width=8, norm="group"),
+    return TrainConfig(model="corr2d-s", model_args=dict(max_disp=16, stem=8, feat=16, width=8, norm="group"),
                        iters=3, batch_size=4, crop=(32, 64), lr=1e-3, workers=0, log_every=1, checkpoint_every=2,
                        seed=11)
 

@@ -83,8 +83,8 @@ def test_an_untrained_baseline_and_a_checkpoint_evaluate(capsys, midd, tmp_path)
                              '{"max_disp": 16, "block_size": 3}', "--json", "--device", "cpu")
     assert code == 0, err
     assert json.loads(out)["value"] < 50
-    ckpt = save_checkpoint(tmp_path / "net.pt", create_model("lightstereo-s"))
-    code, out, err = run_cli(capsys, *dataset_args(midd), "--checkpoint", ckpt, "--model", "lightstereo-s", "--json")
+    ckpt = save_checkpoint(tmp_path / "net.pt", create_model("corr2d-s"))
+    code, out, err = run_cli(capsys, *dataset_args(midd), "--checkpoint", ckpt, "--model", "corr2d-s", "--json")
     assert code == 0, err
     assert all(np.isfinite(v) for v in json.loads(out)["mean"].values())
 
@@ -92,7 +92,7 @@ def test_an_untrained_baseline_and_a_checkpoint_evaluate(capsys, midd, tmp_path)
 @pytest.mark.parametrize("extra,message", [
     (["--model", "sgbm", "--protocol", "paper"], "unknown protocol 'paper'"),
     (["--model", "nonet"], "unknown model 'nonet'"),
-    (["--model", "lightstereo-s"], "has learned weights: give --checkpoint"),
+    (["--model", "corr2d-s"], "has learned weights: give --checkpoint"),
     (["--model", "sgbm", "--model-args", "{bad"], "not valid JSON"),
     (["--model", "sgbm", "--benchmark", "sintel"], "unknown benchmark 'sintel'"),
     (["--predictions", "PREDS", "--model", "sgbm"], "not both"),
@@ -114,9 +114,9 @@ def test_bad_input_exits_2_with_a_clear_message(capsys, midd, tmp_path, extra, m
 def test_checkpoint_of_another_model_exits_2(capsys, midd, tmp_path):
     from stereo.models import create_model, save_checkpoint
 
-    ckpt = save_checkpoint(tmp_path / "net.pt", create_model("lightstereo-s"))
+    ckpt = save_checkpoint(tmp_path / "net.pt", create_model("corr2d-s"))
     code, _, err = run_cli(capsys, *dataset_args(midd), "--checkpoint", ckpt, "--model", "gwcnet")
-    assert code == 2 and "holds model 'lightstereo-s', not 'gwcnet'" in err
+    assert code == 2 and "holds model 'corr2d-s', not 'gwcnet'" in err
 
 
 @pytest.mark.shared_data

@@ -15,29 +15,29 @@ from stereo.transforms import normalize
 from train_toys import one_torch_thread, synthetic_dataset  # noqa: F401 (autouse fixture)
 
 TINY = {
-    "lightstereo-s": dict(max_disp=32, stem=8, feat=16, width=8),
-    "lightstereo-l": dict(max_disp=32, stem=8, feat=16, width=8),
+    "corr2d-s": dict(max_disp=32, stem=8, feat=16, width=8),
+    "corr2d-l": dict(max_disp=32, stem=8, feat=16, width=8),
     "gwcnet": dict(max_disp=32, base=8, groups=8, volume_channels=8, hourglasses=1),
 }
 
 
 def test_registry_lists_builtin_models_with_descriptions():
     models = list_models()
-    for name in ("sgbm", "lightstereo-s", "lightstereo-l", "gwcnet"):
+    for name in ("sgbm", "corr2d-s", "corr2d-l", "gwcnet"):
         assert name in models and models[name]
     assert list(models) == sorted(models)
 
 
 def test_unknown_model_names_the_known_ones():
-    with pytest.raises(ModelError, match=r"unknown model 'nope'.*lightstereo-s"):
+    with pytest.raises(ModelError, match=r"unknown model 'nope'.*corr2d-s"):
         create_model("nope")
 
 
 def test_bad_arguments_are_model_errors():
     with pytest.raises(ModelError, match="bad arguments"):
-        create_model("lightstereo-s", colour="red")
+        create_model("corr2d-s", colour="red")
     with pytest.raises(ModelError, match="multiple of 4"):
-        create_model("lightstereo-s", max_disp=30)
+        create_model("corr2d-s", max_disp=30)
 
 
 def test_plugin_by_import_path_and_target_spelling():
@@ -142,17 +142,17 @@ def test_sgbm_on_middlebury_motorcycle(shared_data):
 
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(1)
-    model = create_model("lightstereo-s", **TINY["lightstereo-s"]).eval()
+    model = create_model("corr2d-s", **TINY["corr2d-s"]).eval()
     path = save_checkpoint(tmp_path / "m.pt", model, extra_info="kept")
     loaded = load_model(path)
-    assert loaded.model_name == "lightstereo-s" and loaded.model_args == TINY["lightstereo-s"]
+    assert loaded.model_name == "corr2d-s" and loaded.model_args == TINY["corr2d-s"]
     assert not loaded.training
     x = torch.randn(1, 3, 32, 64)
     with torch.no_grad():
         assert torch.equal(model(x, x), loaded(x, x))
     assert torch.load(path, weights_only=True)["extra_info"] == "kept"
     assert not list(tmp_path.glob("*.tmp"))
-    with pytest.raises(ModelError, match="holds model 'lightstereo-s', not 'gwcnet'"):
+    with pytest.raises(ModelError, match="holds model 'corr2d-s', not 'gwcnet'"):
         load_model(path, model_name="gwcnet")
 
 
@@ -162,13 +162,16 @@ def test_bad_checkpoints_are_model_errors(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint at all")
     with pytest.raises(ModelError, match="cannot be read"):
         load_model(tmp_path / "junk.pt")
-    torch.save({"weights": torch.zeros(1)}, tmp_path / "foreign.pt")
-    with pytest.raises(ModelError, match="not a stereo checkpoint"):
-        load_model(tmp_path / "foreign.pt")
-    small = create_model("lightstereo-s", **TINY["lightstereo-s"])
+    torch.save({"epoch": 3, "notes": "no tensors"}, tmp_path / "foreign.pt")
+    with pytest.raises(ModelError, match=r"foreign.pt holds no model weights in a known layout.*\['epoch', 'notes'\]"):
+        load_model(tmp_path / "foreign.pt", model_name="corr2d-s")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "bare.pt")
+    with pytest.raises(ModelError, match=r"bare.pt \(state_dict layout\) does not say which model"):
+        load_model(tmp_path / "bare.pt")
+    small = create_model("corr2d-s", **TINY["corr2d-s"])
     state = small.state_dict()
     state.pop(next(iter(state)))
-    torch.save({"model_name": "lightstereo-s", "model_args": {**TINY["lightstereo-s"], "feat": 24},
+    torch.save({"model_name": "corr2d-s", "model_args": {**TINY["corr2d-s"], "feat": 24},
                 "model_state": state}, tmp_path / "mismatch.pt")
-    with pytest.raises(ModelError, match=r"does not match model 'lightstereo-s'.*missing keys.*shape mismatches"):
+    with pytest.raises(ModelError, match=r"does not match model 'corr2d-s'.*missing keys.*shape mismatches"):
         load_model(tmp_path / "mismatch.pt")

@@ -143,7 +143,7 @@ def test_real_samples_rank_mix_status_export(shared_data, tmp_path, capsys):
         return {"name": name, "label": label, "format": fmt, "root": str(shared_data / root), **extra}
     sched = {"iters": 2, "batch_size": 1, "crop": [64, 128], "checkpoint_every": 1, "args": {"workers": 0}}
     config = {
-        "experiment": "real-subset", "model": {"name": "lightstereo-s"},
+        "experiment": "real-subset", "model": {"name": "corr2d-s"},
         "pretrain": {"label": "SF", "dataset": real("SceneFlow", "SF", "sceneflow", "SceneFlow")},
         "train": [real("SceneFlow-train", "SFT", "sceneflow", "SceneFlow")],
         "benchmarks": [real("KITTI2015", "K15", "kitti15", "KITTI2015", benchmark="kitti15",

@@ -17,7 +17,7 @@ SMALL = dict(max_disp=32, stem=8, feat=16, width=16)
 
 
 def tiny_config(**kw) -> TrainConfig:
-    base = dict(model="lightstereo-s", model_args=SMALL, iters=6, batch_size=2, crop=(32, 64), lr=1e-3,
+    base = dict(model="corr2d-s", model_args=SMALL, iters=6, batch_size=2, crop=(32, 64), lr=1e-3,
                 workers=0, log_every=1, checkpoint_every=3, seed=7)
     return TrainConfig(**{**base, **kw})
 
@@ -113,7 +113,7 @@ def test_classical_and_mismatched_models_are_refused(tmp_path):
         train(tiny_config(amp="fp16", device="cpu"), data, tmp_path / "a", transform=shift_and_gain)
     with pytest.raises(TrainingError, match="batch_size"):
         train(tiny_config(batch_size=0), data, tmp_path / "b", transform=shift_and_gain)
-    other = create_model("lightstereo-s", **{**SMALL, "feat": 24})
+    other = create_model("corr2d-s", **{**SMALL, "feat": 24})
     save_checkpoint(tmp_path / "other.pt", other)
     with pytest.raises(ModelError, match="init checkpoint .*does not match"):
         train(tiny_config(init=str(tmp_path / "other.pt")), data, tmp_path / "i", transform=shift_and_gain)
@@ -122,7 +122,7 @@ def test_classical_and_mismatched_models_are_refused(tmp_path):
 def test_init_checkpoint_is_the_starting_point(tmp_path):
     data = synthetic_dataset(2, 32, 64, 32)
     torch.manual_seed(123)
-    start = create_model("lightstereo-s", **SMALL)
+    start = create_model("corr2d-s", **SMALL)
     save_checkpoint(tmp_path / "sf.pt", start)
     config = tiny_config(iters=1, lr=1e-12, init=str(tmp_path / "sf.pt"), checkpoint_every=0)
     train(config, data, tmp_path / "ft", transform=shift_and_gain)

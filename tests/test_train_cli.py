@@ -14,7 +14,7 @@ TINY = json.dumps({"max_disp": 32, "stem": 8, "feat": 16, "width": 8})
 
 
 def common(out, iters=2):
-    return ["--model", "lightstereo-s", "--model-args", TINY, "--iters", str(iters), "--batch-size", "1",
+    return ["--model", "corr2d-s", "--model-args", TINY, "--iters", str(iters), "--batch-size", "1",
             "--crop", "64x96", "--workers", "0", "--log-every", "1", "--out", str(out)]
 
 
@@ -26,7 +26,7 @@ def test_train_one_real_dataset_then_rerun_resumes(shared_data, tmp_path, capsys
     out = json.loads(capsys.readouterr().out)
     assert out["iters"] == 2 and out["checkpoint"] == str(tmp_path / "run" / "final.pt")
     ckpt = torch.load(out["checkpoint"], weights_only=True)
-    assert ckpt["model_name"] == "lightstereo-s" and ckpt["config"]["crop"] == [64, 96]
+    assert ckpt["model_name"] == "corr2d-s" and ckpt["config"]["crop"] == [64, 96]
     assert len((tmp_path / "run" / "log.jsonl").read_text().splitlines()) == 2
     mtime = (tmp_path / "run" / "final.pt").stat().st_mtime_ns
     assert main(args) == 0                                   # complete: returns the same checkpoint
@@ -39,7 +39,7 @@ def test_train_configured_datasets_concatenated(shared_data, tmp_path, capsys):
     config = tmp_path / "exp.yaml"
     config.write_text(f"""
 experiment: cli-test
-model: {{name: lightstereo-s}}
+model: {{name: corr2d-s}}
 pretrain: {{checkpoint: sf.pt}}
 train:
   - {{name: Moto, format: middlebury, root: {shared_data / 'MiddEval3'}, options: {{resolution: Q, subset: true}}}}

@@ -20,8 +20,8 @@ BANNER = ("NOTE: the demo trains and evaluates on procedural STAND-INS rendered 
           "datasets: its numbers say nothing about SceneFlow, KITTI, Middlebury or ETH3D.")
 
 # (pretrain, finetune, mix) iterations, batch, crop: quick ≈ a minute for tests, full < 10 min on 2 CPU cores
-SCALES = {"quick": {"iters": (12, 4, 6), "batch": 2, "crop": [64, 128], "model": "lightstereo-s"},
-          "full": {"iters": (300, 30, 50), "batch": 2, "crop": [96, 192], "model": "lightstereo-s"}}
+SCALES = {"quick": {"iters": (12, 4, 6), "batch": 2, "crop": [64, 128], "model": "corr2d-s"},
+          "full": {"iters": (300, 30, 50), "batch": 2, "crop": [96, 192], "model": "corr2d-s"}}
 
 
 def register(subparsers) -> None:

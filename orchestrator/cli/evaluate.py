@@ -11,7 +11,11 @@ from orchestrator.cli.common import add_dataset_arguments, emit_json, progress, 
 
 EPILOG = """\
 Predictor (exactly one):
-  --checkpoint C [--model M]   a trained model (M, when given, must match the checkpoint's model)
+  --checkpoint C [--model M [--model-args JSON]]
+                               a trained model: our checkpoints (train/import-checkpoint), OpenStereo files
+                               ({model_state: ...}, with or without DDP's module. prefix) or plain state dicts,
+                               loaded strictly into M. M is required for foreign files and must match the model an
+                               own checkpoint records; the model is never taken from an import path in a file.
   --model sgbm [--model-args JSON]   an untrained classical baseline
   --predictions DIR            "bring your own predictions": DIR/<name>.pfm, or DIR/<name>.png (16-bit, x256),
                                <name> = the sample's name (KITTI 000046_10, MiddEval3 Motorcycle, ETH3D
@@ -44,11 +48,13 @@ def register(subparsers) -> None:
     p.add_argument("--benchmark", default=None, metavar="B",
                    help="kitti12 | kitti15 | middlebury | eth3d (default: a configured NAME's benchmark, or the "
                         "dataset's format when it is one)")
-    p.add_argument("--checkpoint", metavar="C", help="model checkpoint (.pt) written by `orchestrate train`")
-    p.add_argument("--model", metavar="M", help="model name: with --checkpoint a check, alone an untrained "
-                                                "baseline such as sgbm")
+    p.add_argument("--checkpoint", metavar="C", help="model weights: our checkpoint (.pt, `orchestrate train`), an "
+                                                     "OpenStereo checkpoint or a plain state dict")
+    p.add_argument("--model", metavar="M", help="model name: with --checkpoint the model to build (required for "
+                                                "OpenStereo/state-dict files), alone an untrained baseline (sgbm)")
     p.add_argument("--model-args", metavar="JSON", default=None,
-                   help="arguments of an untrained --model, as a JSON object (e.g. '{\"block_size\": 7}')")
+                   help="arguments of --model, as a JSON object (e.g. '{\"block_size\": 7}'); with --checkpoint "
+                        "they replace the ones the checkpoint records")
     p.add_argument("--predictions", metavar="DIR", help="score the disparity files in DIR instead of a model")
     p.add_argument("--protocol", default=None, metavar="P",
                    help="stereo-anything | igev | raft-stereo (default: the configuration's protocol for a "
@@ -77,6 +83,17 @@ def _device(spec: str):
     return device
 
 
+def _model_args(args) -> dict:
+    from stereo.errors import ModelError
+    try:
+        model_args = json.loads(args.model_args) if args.model_args else {}
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"--model-args is not valid JSON: {exc}") from None
+    if not isinstance(model_args, dict):
+        raise ModelError("--model-args must be a JSON object")
+    return model_args
+
+
 def _predictor(args):
     """The model or prediction folder the arguments name (StereoError for a bad combination)."""
     from stereo.errors import ModelError, StereoError
@@ -88,18 +105,11 @@ def _predictor(args):
         return PredictionFolder(args.predictions)
     from stereo.models import create_model, load_model
     if args.checkpoint:
-        if args.model_args:
-            raise ModelError("--model-args cannot change a checkpoint's model (its arguments are stored in it)")
-        return load_model(args.checkpoint, model_name=args.model)
+        model_args = _model_args(args) if args.model_args else None   # None: the ones our checkpoints record
+        return load_model(args.checkpoint, model_name=args.model, model_args=model_args)
     if not args.model:
         raise StereoError("name what to evaluate: --checkpoint C, --model sgbm or --predictions DIR")
-    try:
-        model_args = json.loads(args.model_args) if args.model_args else {}
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"--model-args is not valid JSON: {exc}") from None
-    if not isinstance(model_args, dict):
-        raise ModelError("--model-args must be a JSON object")
-    model = create_model(args.model, **model_args)
+    model = create_model(args.model, **_model_args(args))
     if getattr(model, "trainable", True) and any(True for _ in model.parameters()):
         raise ModelError(f"model {args.model!r} has learned weights: give --checkpoint (only untrained baselines "
                          f"such as sgbm are evaluated without one)")

@@ -120,4 +120,5 @@ def create_model(name: str, **args) -> nn.Module:
     return model
 
 
-from stereo.models.checkpoint import load_checkpoint, load_model, load_weights, save_checkpoint  # noqa: E402,F401
+from stereo.models.checkpoint import (load_checkpoint, load_into, load_model, load_weights,  # noqa: E402,F401
+                                     save_checkpoint)

@@ -1,8 +1,18 @@
-"""Checkpoint files: a plain dict `{model_name, model_args, model_state, ...}` written atomically.
+"""Checkpoint files: reading any supported layout, strict loading, and writing our own format.
 
-Training checkpoints add optimizer, scheduler, scaler, RNG states and the data position (see `stereo.train`).
-Everything stored is plain data or tensors, so files load with `torch.load(weights_only=True)`: opening a
-checkpoint never runs code from it.
+Our format is a plain dict `{model_name, model_args, model_state, ...}` written atomically (training checkpoints
+add optimizer, scheduler, scaler, RNG states and the data position, see `stereo.train`). Foreign files are
+recognised by their layout (`detect_layout`):
+
+- `stereo`: our own checkpoints (a dict with `model_name`, `model_args`, `model_state`);
+- `openstereo`: OpenStereo's trainer files (`{epoch, model_state, optimizer_state, ...}`; `model` when there is
+  no `model_state`), with or without DDP's `module.` key prefix;
+- `state_dict`: a plain state dict (names → tensors), with or without the prefix.
+
+A checkpoint is data. Every file is read with `torch.load(weights_only=True)`; the model is always built from
+the caller's (the configuration's or `--model`'s) name, never from a name stored in the file, so loading never
+imports code: a recorded name that disagrees with the configured one is refused naming both, and a recorded
+import-path model is never resolved.
 """
 from __future__ import annotations
 
@@ -17,6 +27,9 @@ from torch import nn
 from stereo.errors import ModelError
 
 REQUIRED = ("model_name", "model_args", "model_state")
+LAYOUTS = ("stereo", "openstereo", "state_dict")
+DDP_PREFIX = "module."
+SHOWN_KEYS = 5
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
@@ -37,18 +50,21 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+def _bare(model: nn.Module) -> nn.Module:
+    bare = getattr(model, "module", model)
+    return getattr(bare, "_orig_mod", bare)
+
+
 def model_state(model: nn.Module) -> dict[str, torch.Tensor]:
     """The state dict of the bare model (unwrapping DDP / torch.compile wrappers), on CPU."""
-    bare = getattr(model, "module", model)
-    bare = getattr(bare, "_orig_mod", bare)
-    return {k: v.detach().cpu() for k, v in bare.state_dict().items()}
+    return {k: v.detach().cpu() for k, v in _bare(model).state_dict().items()}
 
 
 def save_checkpoint(path, model: nn.Module, model_name: str | None = None, model_args: dict | None = None,
                     **extra) -> Path:
     """Write `{model_name, model_args, model_state, **extra}` atomically; name/args default to the ones
     `create_model` attached to the model."""
-    bare = getattr(getattr(model, "module", model), "_orig_mod", getattr(model, "module", model))
+    bare = _bare(model)
     name = model_name or getattr(bare, "model_name", None)
     if not name:
         raise ModelError("save_checkpoint needs model_name (the model was not made by create_model)")
@@ -57,50 +73,128 @@ def save_checkpoint(path, model: nn.Module, model_name: str | None = None, model
                              path)
 
 
-def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint dict; a missing, unreadable or foreign file is a ModelError naming it."""
+def read_file(path, map_location: str | torch.device = "cpu") -> Any:
+    """`torch.load(weights_only=True)` of any checkpoint; a missing, truncated or corrupt file → ModelError."""
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises many types for truncated / foreign files
-        raise ModelError(f"checkpoint {path} cannot be read ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in REQUIRED):
-        keys = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ModelError(f"checkpoint {path} is not a stereo checkpoint: needs {', '.join(REQUIRED)}, has {keys}")
-    return ckpt
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for truncated / foreign / code-carrying files
+        raise ModelError(f"checkpoint {path} cannot be read as weights (truncated, corrupt, or not a weights-only "
+                         f"PyTorch file): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
 
 
-def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint") -> nn.Module:
-    """Load a state dict strictly; missing/unexpected keys or shape mismatches become one clear ModelError."""
-    own = model.state_dict()
+def _is_state_dict(obj: Any) -> bool:
+    return isinstance(obj, dict) and bool(obj) and all(isinstance(k, str) and torch.is_tensor(v)
+                                                        for k, v in obj.items())
+
+
+def strip_ddp_prefix(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Drop one leading `module.` from every key that has it, when any key has it (as OpenStereo's loader does)."""
+    if not any(k.startswith(DDP_PREFIX) for k in state):
+        return state
+    return {(k[len(DDP_PREFIX):] if k.startswith(DDP_PREFIX) else k): v for k, v in state.items()}
+
+
+def detect_layout(obj: Any, path) -> tuple[str, dict[str, torch.Tensor], str | None]:
+    """(layout, state dict, recorded model name or None) of a loaded checkpoint object; ModelError otherwise."""
+    if isinstance(obj, dict) and all(k in obj for k in REQUIRED) and _is_state_dict(obj["model_state"]):
+        name = obj["model_name"]
+        return "stereo", strip_ddp_prefix(obj["model_state"]), name if isinstance(name, str) else repr(name)
+    if isinstance(obj, dict):
+        for key in ("model_state", "model"):
+            if key in obj and _is_state_dict(obj[key]):
+                return "openstereo", strip_ddp_prefix(obj[key]), None
+        if _is_state_dict(obj):
+            return "state_dict", strip_ddp_prefix(obj), None
+    keys = sorted(map(str, obj))[:10] if isinstance(obj, dict) else type(obj).__name__
+    raise ModelError(f"checkpoint {path} holds no model weights in a known layout ({', '.join(LAYOUTS)}): "
+                     f"found {keys}")
+
+
+def read_state_dict(path) -> dict[str, torch.Tensor]:
+    """The weights of a file in any supported layout (for backbone weights: no model name is checked)."""
+    return detect_layout(read_file(path), path)[1]
+
+
+def _few(items: list[str]) -> str:
+    return ", ".join(items[:SHOWN_KEYS]) + (f" and {len(items) - SHOWN_KEYS} more" if len(items) > SHOWN_KEYS else "")
+
+
+def strict_mismatch(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> str | None:
+    """What keeps `state` from loading strictly into a model whose state dict is `own` (None when it fits)."""
     missing = [k for k in own if k not in state]
     unexpected = [k for k in state if k not in own]
     shapes = [f"{k} {tuple(state[k].shape)} vs model {tuple(v.shape)}" for k, v in own.items()
               if k in state and tuple(state[k].shape) != tuple(v.shape)]
-    if missing or unexpected or shapes:
-        def few(items):
-            return ", ".join(items[:5]) + (f" and {len(items) - 5} more" if len(items) > 5 else "")
-        parts = [f"{len(missing)} missing keys ({few(missing)})" if missing else "",
-                 f"{len(unexpected)} unexpected keys ({few(unexpected)})" if unexpected else "",
-                 f"{len(shapes)} shape mismatches ({few(shapes)})" if shapes else ""]
+    parts = [f"{len(missing)} missing keys ({_few(missing)})" if missing else "",
+             f"{len(unexpected)} unexpected keys ({_few(unexpected)})" if unexpected else "",
+             f"{len(shapes)} shape mismatches ({_few(shapes)})" if shapes else ""]
+    return "; ".join(p for p in parts if p) or None
+
+
+def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint") -> nn.Module:
+    """Load a state dict strictly; missing/unexpected keys or shape mismatches become one clear ModelError."""
+    problem = strict_mismatch(model.state_dict(), state)
+    if problem:
         raise ModelError(f"{source} does not match model {getattr(model, 'model_name', type(model).__name__)!r}: "
-                         + "; ".join(p for p in parts if p))
+                         + problem)
     model.load_state_dict(state, strict=True)
     return model
 
 
-def load_model(path, model_name: str | None = None, map_location: str | torch.device = "cpu") -> nn.Module:
-    """The model a checkpoint describes, with its weights, in eval mode.
+def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read one of our own checkpoints (resuming needs its optimizer and RNG state); other files → ModelError."""
+    ckpt = read_file(path, map_location)
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in REQUIRED):
+        keys = sorted(map(str, ckpt)) if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ModelError(f"checkpoint {path} is not a stereo checkpoint: needs {', '.join(REQUIRED)}, has {keys}")
+    return ckpt
 
-    `model_name`, when given (e.g. the CLI's `--model`), must match the checkpoint's; otherwise ModelError.
+
+def check_recorded_model(path, recorded: str | None, model_name: str) -> None:
+    """Refuse a checkpoint whose recorded model is not the configured one (the names are compared, nothing is
+    imported)."""
+    from stereo.models import canonical_name
+
+    if recorded is not None and recorded != canonical_name(model_name)[0]:
+        raise ModelError(f"checkpoint {path} holds model {recorded!r}, not {model_name!r} (the model asked for)")
+
+
+def load_into(model: nn.Module, path, model_name: str, map_location: str | torch.device = "cpu",
+              role: str = "checkpoint") -> str:
+    """Load the weights of `path` (any layout) strictly into `model`, built by the caller as `model_name`;
+    returns the layout found. `role` names the file in messages (e.g. "init checkpoint")."""
+    layout, state, recorded = detect_layout(read_file(path, map_location), path)
+    check_recorded_model(path, recorded, model_name)
+    load_weights(model, state, source=f"{role} {path} ({layout} layout)")
+    return layout
+
+
+def load_model(path, model_name: str | None = None, model_args: dict | None = None,
+               map_location: str | torch.device = "cpu") -> nn.Module:
+    """The configured model with the weights of `path`, in eval mode.
+
+    `model_name` is the configuration's (or `--model`'s) model. Without it only our own checkpoints of a built-in
+    (registered) model are loaded by their recorded name; a recorded import path is refused, never imported.
+    `model_args` default to the ones recorded in our own checkpoints ({} for foreign files).
     """
-    from stereo.models import canonical_name, create_model
+    from stereo.models import create_model, is_import_path
 
-    ckpt = load_checkpoint(path, map_location)
-    if model_name is not None and canonical_name(model_name)[0] != ckpt["model_name"]:
-        raise ModelError(f"checkpoint {path} holds model {ckpt['model_name']!r}, not {model_name!r}")
-    model = create_model(ckpt["model_name"], **ckpt["model_args"])
-    load_weights(model, ckpt["model_state"], source=f"checkpoint {path}")
+    obj = read_file(path, map_location)
+    layout, state, recorded = detect_layout(obj, path)
+    if model_name is None:
+        if recorded is None:
+            raise ModelError(f"checkpoint {path} ({layout} layout) does not say which model it holds: name it "
+                             f"(--model M, or the configuration's model)")
+        if is_import_path(recorded):
+            raise ModelError(f"checkpoint {path} names the import-path model {recorded!r}; a checkpoint never "
+                             f"decides what code runs: name the model (--model M, or the configuration's model)")
+        model_name = recorded
+    check_recorded_model(path, recorded, model_name)
+    if model_args is None:
+        model_args = dict(obj["model_args"]) if layout == "stereo" and isinstance(obj["model_args"], dict) else {}
+    model = create_model(model_name, **model_args)
+    load_weights(model, state, source=f"checkpoint {path} ({layout} layout)")
     return model.eval()

@@ -1,4 +1,5 @@
-"""`lightstereo-s` / `lightstereo-l`: light 2D-aggregation networks in the LightStereo style.
+"""`corr2d-s` / `corr2d-l`: small 2D-aggregation networks of our own design (not LightStereo: see
+`stereo.models.lightstereo` for the published model).
 
 Correlation cost volume at 1/4 resolution (max_disp/4 disparity channels), aggregated by a 2D encoder-decoder
 that treats disparities as channels and is guided by the left features, soft-argmin regression, and learned
@@ -55,7 +56,7 @@ class Aggregation(nn.Module):
         return cost + self.out(y0)
 
 
-class LightStereo(nn.Module):
+class Corr2dNet(nn.Module):
     """Correlation volume at 1/4, 2D aggregation, soft-argmin, convex upsampling."""
 
     loss_weights = (0.3, 1.0)
@@ -64,7 +65,7 @@ class LightStereo(nn.Module):
                  norm: str = "batch"):
         super().__init__()
         if max_disp < 8 or max_disp % 4:
-            raise ModelError(f"lightstereo: max_disp must be a multiple of 4 (>= 8), got {max_disp}")
+            raise ModelError(f"corr2d: max_disp must be a multiple of 4 (>= 8), got {max_disp}")
         self.max_disp = max_disp
         self.num_disp = max_disp // 4
         self.features = FeatureNet(stem, feat, blocks, norm)
@@ -87,13 +88,13 @@ class LightStereo(nn.Module):
         return [coarse, full]
 
 
-@register_model("lightstereo-s")
-def lightstereo_s(**args) -> LightStereo:
-    """LightStereo-style S: 1/4 correlation volume, light 2D aggregation, convex upsampling (CPU-trainable)."""
-    return LightStereo(**{"stem": 16, "feat": 48, "width": 32, "blocks": 1, **args})
+@register_model("corr2d-s")
+def corr2d_s(**args) -> Corr2dNet:
+    """Our small net: 1/4 correlation volume, light 2D aggregation, convex upsampling (CPU-trainable, 0.5 M)."""
+    return Corr2dNet(**{"stem": 16, "feat": 48, "width": 32, "blocks": 1, **args})
 
 
-@register_model("lightstereo-l")
-def lightstereo_l(**args) -> LightStereo:
-    """LightStereo-style L: wider features and a deeper 2D aggregation than -s."""
-    return LightStereo(**{"stem": 32, "feat": 96, "width": 64, "blocks": 3, **args})
+@register_model("corr2d-l")
+def corr2d_l(**args) -> Corr2dNet:
+    """Our small net, wider: as corr2d-s with wider features and a deeper 2D aggregation (5.3 M)."""
+    return Corr2dNet(**{"stem": 32, "feat": 96, "width": 64, "blocks": 3, **args})
