@@ -26,7 +26,8 @@ pretrain:
     label: SF
     format: sceneflow
     root: data/SceneFlow
-    options: {pass: clean}
+    # The released configs: final render pass; FlyingThings3D TRAIN only (plus Monkaa and Driving), never TEST.
+    options: {pass: final, params: {things_split: TRAIN}}
     metadata: {venue: CVPR16, indoor: true, outdoor: true, dynamic: true, video: true, dense: true, weather: false,
                accuracy: High, diversity: High, type: Syn, resolution: 960x540, baseline: 0.54 m, focal_length: "-",
                range: 0-10501, average: 53.9, median: 36}
@@ -72,7 +73,7 @@ train:
     label: ST
     format: sintel
     root: data/Sintel
-    options: {pass: clean}
+    options: {pass: final}   # the released configs train on Sintel's final pass
     metadata: {venue: ECCV12, indoor: true, outdoor: true, dynamic: true, video: true, dense: true, weather: false,
                accuracy: High, diversity: Med, type: Syn, resolution: 1024x436, baseline: 0.1 m, focal_length: "-",
                range: 0-972, average: 66.5, median: 25}
@@ -152,7 +153,9 @@ benchmarks:
                accuracy: High, diversity: Low, type: LiDAR, resolution: ~0.3 Mpx, baseline: 59.5-60.4 mm,
                focal_length: 529-712 px, range: 0-62, average: 13.7, median: 10}
 
-# The paper's schedules: global batch 16; AdamW, OneCycle, lr 1e-3 for SceneFlow, 5e-4 for fine-tuning.
+# The paper's schedules: global batch 16; AdamW, OneCycle, lr 1e-3 for SceneFlow (the released config: 2.4e-3),
+# 5e-4 for fine-tuning. Gradient clipping (released configs; docs/RECIPE.md): by value 0.1 for SceneFlow and the
+# mixes, by norm 1.0 for single-dataset fine-tunes; change it per schedule with clip: {mode: value|norm|none, max: X}.
 schedule:
   pretrain: {iters: 200000, batch_size: 16, lr: 1.0e-3, crop: [352, 640], checkpoint_every: 5000}
   finetune: {iters: 31250, batch_size: 16, lr: 5.0e-4, crop: [352, 640], checkpoint_every: 2500}

@@ -87,10 +87,17 @@ class ModelConfig:
     train_command: tuple[str, ...] | None = None
     predict_command: tuple[str, ...] | None = None
     decoder: str | None = None          # how an external predict_command's outputs are read (default pfm)
+    label: str | None = None            # short name in tables and node names (default: name); not in any key
+    pretrain_checkpoint: Path | None = None   # this model's own SceneFlow checkpoint (instead of pretrain:)
 
     @property
     def external(self) -> bool:
         return self.train_command is not None
+
+    @property
+    def display(self) -> str:
+        """The model's name in tables, node names and `--json` output."""
+        return self.label or self.name
 
     def to_spec(self) -> dict:
         return {"name": self.name, "args": dict(self.args), "target": self.target,
@@ -99,9 +106,19 @@ class ModelConfig:
                 "decoder": self.decoder}
 
 
+#: Gradient clipping per schedule when none is configured (the released configs): by value 0.1 for SceneFlow
+#: pre-training and the mixes, by norm 1.0 for single-dataset fine-tunes. (mode, threshold).
+DEFAULT_CLIP = {"pretrain": ("value", 0.1), "finetune": ("norm", 1.0), "mix": ("value", 0.1)}
+#: `stereo.train.TrainConfig`'s own clipping defaults: a schedule that matches them adds nothing to its spec
+#: (so the keys of runs made before clipping was configurable stay the same).
+TRAINER_CLIP = ("value", 0.1)
+CLIP_MODES = ("value", "norm", "none")
+
+
 @dataclass(frozen=True)
 class ScheduleConfig:
-    """One training schedule (iterations and the trainer arguments that differ from the paper's defaults)."""
+    """One training schedule (iterations and the trainer arguments that differ from the paper's defaults).
+    `clip`: (mode, threshold) of gradient clipping, mode value | norm | none; None leaves it to `args`."""
 
     iters: int
     batch_size: int = 16
@@ -109,6 +126,7 @@ class ScheduleConfig:
     crop: tuple[int, int] | None = None
     checkpoint_every: int | None = None
     args: Mapping[str, Any] = field(default_factory=dict)   # any other `stereo.train.TrainConfig` field
+    clip: tuple[str, float | None] | None = None
 
     def to_spec(self) -> dict:
         out = {"iters": self.iters, "batch_size": self.batch_size}
@@ -119,6 +137,11 @@ class ScheduleConfig:
         if self.checkpoint_every is not None:
             out["checkpoint_every"] = self.checkpoint_every
         out.update(self.args)
+        if self.clip is not None and self.clip != TRAINER_CLIP:
+            mode, limit = self.clip
+            out["clip_mode"] = mode
+            if mode != "none":
+                out["clip_value" if mode == "value" else "max_norm"] = limit
         return out
 
 
@@ -158,6 +181,10 @@ class EvaluationConfig:
 
 @dataclass(frozen=True)
 class ExperimentConfig:
+    """The validated experiment. `models` lists every configured model (`model:` spells a list of one); `model`
+    is the first, the ranking model: `rank` fine-tunes it per training dataset, every model gets its baseline
+    and its mixes (the paper ranks with NMRF-SwinT and trains the best mix for each model of its ablation)."""
+
     name: str
     model: ModelConfig
     pretrain: PretrainConfig
@@ -176,6 +203,16 @@ class ExperimentConfig:
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
     # dataset fingerprints taken while this configuration is in use, by dataset identity (orchestrator.plan)
     fingerprints: dict = field(default_factory=dict, repr=False, compare=False)
+    models: tuple[ModelConfig, ...] = ()
+
+    def __post_init__(self):
+        if not self.models:
+            object.__setattr__(self, "models", (self.model,))
+
+    @property
+    def multi_model(self) -> bool:
+        """Several models: node names and row labels then carry the model's label."""
+        return len(self.models) > 1
 
     def all_datasets(self) -> list[DatasetConfig]:
         out = [self.pretrain.dataset] if self.pretrain.dataset else []
@@ -384,11 +421,34 @@ def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
                          line=r.line(path))
 
 
-_SCHEDULE_KEYS = ("iters", "batch_size", "lr", "crop", "checkpoint_every", "args")
+_SCHEDULE_KEYS = ("iters", "batch_size", "lr", "crop", "checkpoint_every", "args", "clip")
 
 
-def _schedule(r: _Reader, value, path) -> ScheduleConfig:
+def _clip(r: _Reader, v: dict, path, kind: str, args: dict) -> tuple[str, float | None] | None:
+    """The schedule's clipping: `clip: {mode: value|norm|none, max: X}`, else the kind's default (unless
+    `args` sets the trainer's clip fields itself)."""
+    given = v.get("clip")
+    if given is None:
+        if {"clip_mode", "clip_value", "max_norm"} & set(args):
+            return None
+        return DEFAULT_CLIP.get(kind)
+    if {"clip_mode", "clip_value", "max_norm"} & set(args):
+        r.fail(path + ("clip",), "give clipping either as clip or as args.clip_mode/clip_value/max_norm, not both")
+    c = r.mapping(given, path + ("clip",), ("mode", "max"), required=("mode",))
+    mode = r.string(c["mode"], path + ("clip", "mode"))
+    if mode not in CLIP_MODES:
+        r.fail(path + ("clip", "mode"), f"expected one of {', '.join(CLIP_MODES)}, got {mode!r}")
+    if mode == "none":
+        if c.get("max") is not None:
+            r.fail(path + ("clip", "max"), "mode none takes no max")
+        return ("none", None)
+    default = 0.1 if mode == "value" else 1.0
+    return (mode, default if c.get("max") is None else r.number(c["max"], path + ("clip", "max"), positive=True))
+
+
+def _schedule(r: _Reader, value, path, kind: str = "") -> ScheduleConfig:
     v = r.mapping(value, path, _SCHEDULE_KEYS, required=("iters",))
+    args = dict(r.typed(v.get("args") or {}, path + ("args",), dict, "a mapping"))
     crop = v.get("crop")
     if crop is not None:
         if not (isinstance(crop, list) and len(crop) == 2 and all(isinstance(c, int) and not isinstance(c, bool)
@@ -402,12 +462,19 @@ def _schedule(r: _Reader, value, path) -> ScheduleConfig:
         crop=crop,
         checkpoint_every=None if v.get("checkpoint_every") is None else
         r.integer(v["checkpoint_every"], path + ("checkpoint_every",), minimum=1),
-        args=dict(r.typed(v.get("args") or {}, path + ("args",), dict, "a mapping")))
+        args=args, clip=_clip(r, v, path, kind, args))
 
 
-def _model(r: _Reader, value, path) -> ModelConfig:
-    v = r.mapping(value, path, ("name", "args", "target", "train_command", "predict_command", "decoder"),
-                  required=("name",))
+_MODEL_KEYS = ("name", "args", "target", "train_command", "predict_command", "decoder", "label")
+
+
+def _model(r: _Reader, value, path, *, entry: bool = False) -> ModelConfig:
+    """A `model:` block, or (`entry`) one item of `models:`, which may also name its own pretrain checkpoint."""
+    v = r.mapping(value, path, _MODEL_KEYS + (("pretrain",) if entry else ()), required=("name",))
+    checkpoint = None
+    if v.get("pretrain") is not None:
+        pre = r.mapping(v["pretrain"], path + ("pretrain",), ("checkpoint",), required=("checkpoint",))
+        checkpoint = r.path(pre["checkpoint"], path + ("pretrain", "checkpoint"))
     train_cmd = None if v.get("train_command") is None else r.command(v["train_command"], path + ("train_command",))
     pred_cmd = None if v.get("predict_command") is None else r.command(v["predict_command"],
                                                                         path + ("predict_command",))
@@ -417,7 +484,37 @@ def _model(r: _Reader, value, path) -> ModelConfig:
                        args=dict(r.typed(v.get("args") or {}, path + ("args",), dict, "a mapping")),
                        target=None if v.get("target") is None else r.string(v["target"], path + ("target",)),
                        train_command=train_cmd, predict_command=pred_cmd,
-                       decoder=None if v.get("decoder") is None else r.string(v["decoder"], path + ("decoder",)))
+                       decoder=None if v.get("decoder") is None else r.string(v["decoder"], path + ("decoder",)),
+                       label=None if v.get("label") is None else r.string(v["label"], path + ("label",)),
+                       pretrain_checkpoint=checkpoint)
+
+
+def _models(r: _Reader, top: dict, pretrain_checkpoint: bool) -> tuple[ModelConfig, ...]:
+    """`model:` (one) or `models:` (a list, the first is the ranking model); labels unique, no model twice."""
+    if ("model" in top) == ("models" in top):
+        r.fail((), "give exactly one of model: (one model) or models: (a list of models)")
+    if "model" in top:
+        return (_model(r, top["model"], ("model",)),)
+    items = r.typed(top["models"], ("models",), list, "a list of models")
+    if not items:
+        r.fail(("models",), "no models")
+    models = tuple(_model(r, m, ("models", i), entry=True) for i, m in enumerate(items))
+    seen: dict[str, int] = {}
+    for i, m in enumerate(models):
+        ident = m.display.lower()
+        if ident in seen:
+            r.fail(("models", i, "label"), f"model label {m.display!r} used twice (models[{seen[ident]}]); give "
+                                           "each entry its own label")
+        seen[ident] = i
+        for j, other in enumerate(models[:i]):
+            if other.to_spec() == m.to_spec() and other.pretrain_checkpoint == m.pretrain_checkpoint:
+                r.fail(("models", i), f"models[{i}] is the same model as models[{j}] (same name, arguments and "
+                                      "pretrain): its runs would be the same nodes")
+        if pretrain_checkpoint and len(models) > 1 and m.pretrain_checkpoint is None:
+            r.fail(("models", i), f"model {m.display!r}: pretrain.checkpoint is one model's file; with several "
+                                  f"models give each its own models[{i}].pretrain.checkpoint (or train them all "
+                                  "from pretrain.dataset)")
+    return models
 
 
 def _executor(r: _Reader, value, path) -> ExecutorConfig:
@@ -453,7 +550,7 @@ def _unique_names(r: _Reader, pretrain: PretrainConfig, train, benchmarks) -> No
             seen[ident] = where
 
 
-_TOP_KEYS = ("experiment", "description", "model", "pretrain", "train", "benchmarks", "schedule", "protocol", "seed",
+_TOP_KEYS = ("experiment", "description", "model", "models", "pretrain", "train", "benchmarks", "schedule", "protocol", "seed",
              "revision", "executor", "evaluation", "store", "results")
 
 
@@ -461,10 +558,9 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
                  path: Path | None = None) -> ExperimentConfig:
     """Validate loaded YAML data into an ExperimentConfig (locations from `lines` when known)."""
     r = _Reader(source, lines or {}, base_dir or Path.cwd())
-    top = r.mapping(data, (), _TOP_KEYS, required=("experiment", "model", "pretrain", "train", "benchmarks",
-                                                   "schedule"))
-    model = _model(r, top["model"], ("model",))
+    top = r.mapping(data, (), _TOP_KEYS, required=("experiment", "pretrain", "train", "benchmarks", "schedule"))
     pre = r.mapping(top["pretrain"], ("pretrain",), ("dataset", "checkpoint", "label"))
+    models = _models(r, top, pretrain_checkpoint=pre.get("checkpoint") is not None)
     if (pre.get("dataset") is None) == (pre.get("checkpoint") is None):
         r.fail(("pretrain",), "give exactly one of pretrain.dataset (train it) or pretrain.checkpoint (a file)")
     pretrain = PretrainConfig(
@@ -486,7 +582,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
         r.fail(("benchmarks",), f"a benchmark is listed twice: {bench_ids}")
     sched_in = r.mapping(top["schedule"], ("schedule",), ("pretrain", "finetune", "mix"),
                          required=("finetune", "mix") + (("pretrain",) if pretrain.dataset else ()))
-    schedules = {k: _schedule(r, v, ("schedule", k)) for k, v in sched_in.items() if v is not None}
+    schedules = {k: _schedule(r, v, ("schedule", k), k) for k, v in sched_in.items() if v is not None}
     ev = r.mapping(top.get("evaluation"), ("evaluation",), ("save_predictions",))
     save = ev.get("save_predictions") or []
     if save is True:
@@ -507,7 +603,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
     return ExperimentConfig(
         name=r.string(top["experiment"], ("experiment",)),
         description=r.string(top.get("description") or "", ("description",)),
-        model=model, pretrain=pretrain, train=train, benchmarks=benchmarks, schedules=schedules,
+        model=models[0], models=models, pretrain=pretrain, train=train, benchmarks=benchmarks, schedules=schedules,
         protocol=protocol, seed=r.integer(top.get("seed", 0), ("seed",), minimum=0), revision=revision,
         executor=_executor(r, top.get("executor"), ("executor",)),
         evaluation=EvaluationConfig(tuple(save)), store_url=store_url,

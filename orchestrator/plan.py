@@ -19,7 +19,7 @@ from typing import Any, Iterable, Sequence
 
 from stereo.errors import StereoError
 
-from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig
+from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, ModelConfig
 
 KINDS = ("synth", "pretrain", "finetune", "mix", "evaluate")
 TRAINING_KINDS = ("pretrain", "finetune", "mix")
@@ -149,12 +149,29 @@ def schedule_identity(schedule: dict) -> dict:
 
 
 class Planner:
-    """Builds the nodes of one experiment. Dataset identities are cached by `dataset_identity`, never by name."""
+    """Builds the nodes of one model of an experiment (default: its first, the ranking model). Dataset
+    identities are cached by `dataset_identity`, never by name (`for_model` shares the caches between the
+    models' planners).
 
-    def __init__(self, config: ExperimentConfig):
+    Several models: node names and row labels carry the model's label (`finetune:FSD[NMRF]`, `MIX 3 [NMRF]`)
+    so each row is its own; keys differ through the model's name and arguments, and a single-model
+    configuration plans exactly the keys, names and labels it did before models could be listed."""
+
+    def __init__(self, config: ExperimentConfig, model: ModelConfig | None = None):
         self.config = config
+        self.model = model or config.model
         self._identity: dict[str, dict] = {}
         self._synth: dict[str, PlanNode] = {}
+
+    def for_model(self, model: ModelConfig) -> "Planner":
+        """A planner of another configured model sharing this one's dataset fingerprints and synth nodes."""
+        other = Planner(self.config, model)
+        other._identity, other._synth = self._identity, self._synth
+        return other
+
+    def _tag(self, text: str, sep: str = "") -> str:
+        """`text` marked with the model's label when the experiment has several models."""
+        return f"{text}{sep}[{self.model.display}]" if self.config.multi_model else text
 
     # ---------------------------------------------------------------------------------------- datasets
     def synth_node(self, ds: DatasetConfig) -> PlanNode | None:
@@ -196,31 +213,34 @@ class Planner:
         cfg = self.config
         sched = cfg.schedule(schedule or kind)
         synths = [s for s in (self.synth_node(d) for d in datasets) if s is not None]
-        inputs = {"kind": kind, "model": cfg.model.to_spec(), "init": init.key if init else None,
+        inputs = {"kind": kind, "model": self.model.to_spec(), "init": init.key if init else None,
                   "datasets": [self.identity(d) for d in datasets], "schedule": schedule_identity(sched.to_spec()),
-                  "seed": cfg.seed,
-                  "revision": cfg.revision}
+                  "seed": cfg.seed, "revision": cfg.revision}
         deps = ([init.key] if init else []) + [s.key for s in synths]
-        spec = {"kind": kind, "model": cfg.model.to_spec(), "init": init.key if init else None,
+        spec = {"kind": kind, "model": self.model.to_spec(), "model_label": self.model.display,
+                "init": init.key if init else None,
                 "datasets": [d.to_spec() for d in datasets],
                 "synth": {d.name: self.synth_node(d).key for d in datasets if d.synth},
                 "schedule": sched.to_spec(), "seed": cfg.seed}
-        return PlanNode(key=content_key(inputs), kind=kind, name=name, spec=spec, deps=deps, role=role, label=label,
+        return PlanNode(key=content_key(inputs), kind=kind, name=self._tag(name), spec=spec, deps=deps, role=role,
+                        label=self._tag(label, " "),
                         datasets=[d.name for d in datasets], k=k, ranking_id=ranking_id,
                         cost=float(sched.iters) * sched.batch_size, gpus=cfg.executor.gpus)
 
     def pretrain(self) -> PlanNode:
         cfg = self.config
         label = cfg.pretrain.label
-        if cfg.pretrain.checkpoint is not None:
-            ckpt = cfg.pretrain.checkpoint
+        ckpt = self.model.pretrain_checkpoint or cfg.pretrain.checkpoint
+        if ckpt is not None:
             if not ckpt.is_file():
-                raise ConfigError(f"pretrain.checkpoint {ckpt} does not exist", source=str(cfg.path),
-                                  key="pretrain.checkpoint")
-            inputs = {"kind": "pretrain", "model": cfg.model.to_spec(), "checkpoint": file_digest(ckpt)}
-            return PlanNode(key=content_key(inputs), kind="pretrain", name=f"pretrain:{label}",
-                            spec={"kind": "pretrain", "model": cfg.model.to_spec(), "checkpoint": str(ckpt)},
-                            deps=[], role="baseline", label=label, datasets=[], cost=1.0, gpus=0)
+                where = (f"models[{cfg.models.index(self.model)}].pretrain.checkpoint"
+                         if self.model.pretrain_checkpoint else "pretrain.checkpoint")
+                raise ConfigError(f"{where} {ckpt} does not exist", source=str(cfg.path), key=where)
+            inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": file_digest(ckpt)}
+            return PlanNode(key=content_key(inputs), kind="pretrain", name=self._tag(f"pretrain:{label}"),
+                            spec={"kind": "pretrain", "model": self.model.to_spec(),
+                                  "model_label": self.model.display, "checkpoint": str(ckpt)},
+                            deps=[], role="baseline", label=self._tag(label, " "), datasets=[], cost=1.0, gpus=0)
         ds = cfg.pretrain.dataset
         return self._training("pretrain", f"pretrain:{label}", [ds], None, role="baseline", label=label)
 
@@ -235,11 +255,12 @@ class Planner:
         """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists."""
         cfg = self.config
         out = []
-        short = model.name.split(":", 1)[-1] if model.role != "mix" else f"MIX{model.k}"
+        short = model.name.split(":", 1)[-1] if model.role != "mix" else self._tag(f"MIX{model.k}")
         for b in cfg.benchmarks:
             inputs = {"kind": "evaluate", "model": model.key, "benchmark": b.benchmark, "dataset": self.identity(b),
                       "protocol": cfg.protocol, "revision": cfg.revision}
-            spec = {"kind": "evaluate", "model": cfg.model.to_spec(), "model_node": model.key, "dataset": b.to_spec(),
+            spec = {"kind": "evaluate", "model": self.model.to_spec(), "model_label": self.model.display,
+                    "model_node": model.key, "dataset": b.to_spec(),
                     "benchmark": b.benchmark, "metric": b.metric, "protocol": cfg.protocol,
                     "save_predictions": b.benchmark in cfg.evaluation.save_predictions}
             out.append(PlanNode(key=content_key(inputs), kind="evaluate", name=f"eval:{short}@{b.benchmark}",
@@ -258,6 +279,11 @@ class Planner:
         for ev in self.evaluations(model):
             plan.add(ev)
         return model
+
+    def baseline_plan(self) -> tuple[Plan, PlanNode]:
+        """The model's pretrained (SF-only) model evaluated on every benchmark: its baseline row."""
+        plan = Plan()
+        return plan, self._with_evals(plan, self.pretrain())
 
     def rank_plan(self) -> tuple[Plan, PlanNode, dict[str, PlanNode]]:
         """Baseline + one fine-tune per training dataset, each evaluated on every benchmark.
@@ -279,6 +305,12 @@ class Planner:
         datasets = [self.config.dataset(name) for name in order]
         mixes = [self._with_evals(plan, self.mix(datasets[:k], k, base, ranking_id)) for k in range(1, up_to + 1)]
         return plan, mixes
+
+
+def model_planners(config: ExperimentConfig) -> list[Planner]:
+    """One planner per configured model, the ranking model first, sharing dataset fingerprints."""
+    first = Planner(config)
+    return [first] + [first.for_model(m) for m in config.models[1:]]
 
 
 def critical_path(plan: Plan, cost=None) -> dict[str, float]:
@@ -306,12 +338,13 @@ def check_runnable(config: ExperimentConfig) -> None:
     """Checks that need the `stereo` library (model name, training options, protocol), done before anything
     starts so that a typo fails in a second with the key at fault, not after an hour of training."""
     src = str(config.path or "configuration")
-    model = config.model
-    if not model.external:
-        from stereo.models import list_models
-        if model.target is None and model.name not in list_models():
-            raise ConfigError(f"unknown model {model.name!r}; known: {', '.join(sorted(list_models()))} "
-                              f"(or give target: package.module:callable)", source=src, key="model.name")
+    for i, model in enumerate(config.models):
+        if not model.external:
+            from stereo.models import list_models
+            if model.target is None and model.name not in list_models():
+                where = f"models[{i}].name" if "models" in (config.raw or {}) else "model.name"
+                raise ConfigError(f"unknown model {model.name!r}; known: {', '.join(sorted(list_models()))} "
+                                  f"(or give target: package.module:callable)", source=src, key=where)
     try:
         import dataclasses
         from stereo.train import TrainConfig

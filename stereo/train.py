@@ -41,6 +41,7 @@ from stereo.transforms import collate
 
 LAST, FINAL, LOG = "last.pt", "final.pt", "log.jsonl"
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+CLIP_MODES = ("value", "norm", "none")
 
 
 @dataclass
@@ -56,7 +57,9 @@ class TrainConfig:
     weight_decay: float = 1e-5
     eps: float = 1e-8
     pct_start: float = 0.05                    # OneCycle, cosine annealing, no momentum cycling
-    clip_value: float = 0.1                    # gradient clipping by value
+    clip_mode: str = "value"                   # "value" (SceneFlow, mixes) | "norm" (single-dataset) | "none"
+    clip_value: float = 0.1                    # clip_mode "value": each gradient element to [-v, v]
+    max_norm: float = 1.0                      # clip_mode "norm": the total gradient 2-norm
     max_disp: float = 192                      # supervision: 0 < gt < max_disp
     augment: dict[str, Any] = field(default_factory=dict)  # keyword arguments of build_train_transform
     seed: int = 0
@@ -89,6 +92,10 @@ class TrainConfig:
             problems.append(f"amp must be None, 'bf16' or 'fp16', got {self.amp!r}")
         if self.lr <= 0 or not 0 < self.pct_start < 1:
             problems.append(f"need lr > 0 and 0 < pct_start < 1, got lr={self.lr}, pct_start={self.pct_start}")
+        if self.clip_mode not in CLIP_MODES:
+            problems.append(f"clip_mode must be one of {', '.join(CLIP_MODES)}, got {self.clip_mode!r}")
+        if not (self.clip_value > 0 and self.max_norm > 0):
+            problems.append(f"need clip_value > 0 and max_norm > 0, got {self.clip_value}, {self.max_norm}")
         if self.checkpoint_every < 0 or self.log_every < 1 or self.workers < 0:
             problems.append("checkpoint_every >= 0, log_every >= 1 and workers >= 0 are required")
         if problems:
@@ -219,14 +226,49 @@ def compute_loss(runner, bare, batch: dict, device, max_disp: float, autocast, c
     return _loss(bare, output, target, max_disp)
 
 
-def optimizer_step(loss: torch.Tensor, model, optimizer, scaler, clip_value: float) -> None:
-    """Backward (scaled for fp16), clip gradients by value, step; the scheduler is stepped by the caller."""
+def clip_gradients(parameters, mode: str, clip_value: float = 0.1, max_norm: float = 1.0) -> None:
+    """Clip in place: by value (every element to [-clip_value, clip_value]), by the total 2-norm, or not at all.
+    The released configs clip by value for SceneFlow and mixes and by norm for single-dataset fine-tunes."""
+    if mode == "value":
+        torch.nn.utils.clip_grad_value_(parameters, clip_value)
+    elif mode == "norm":
+        torch.nn.utils.clip_grad_norm_(parameters, max_norm)
+    elif mode != "none":
+        raise TrainingError(f"clip_mode must be one of {', '.join(CLIP_MODES)}, got {mode!r}")
+
+
+def optimizer_step(loss: torch.Tensor, model, optimizer, scaler, clip_value: float = 0.1, clip_mode: str = "value",
+                   max_norm: float = 1.0) -> None:
+    """Backward (scaled for fp16), clip gradients (`clip_gradients`), step; the scheduler is stepped by the caller."""
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
     scaler.unscale_(optimizer)
-    torch.nn.utils.clip_grad_value_(model.parameters(), clip_value)
+    clip_gradients(list(model.parameters()), clip_mode, clip_value, max_norm)
     scaler.step(optimizer)
     scaler.update()
+
+
+def parameter_groups(model, lr: float, weight_decay: float):
+    """The optimizer's parameter groups: the model's own (`model.param_groups(lr=..., weight_decay=...)`, e.g.
+    NMRF's backbone at a lower rate) when it defines them, else all parameters at the configured values."""
+    make = getattr(model, "param_groups", None)
+    if not callable(make):
+        return [{"params": [p for p in model.parameters() if p.requires_grad]}]
+    groups = list(make(lr=lr, weight_decay=weight_decay))
+    seen: set[int] = set()
+    for g in groups:
+        if not isinstance(g, dict) or "params" not in g:
+            raise TrainingError(f"{type(model).__name__}.param_groups must return dicts with 'params', got {g!r}")
+        g["params"] = list(g["params"])
+        ids = {id(p) for p in g["params"]}
+        if ids & seen:
+            raise TrainingError(f"{type(model).__name__}.param_groups names a parameter in two groups")
+        seen |= ids
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and id(p) not in seen]
+    if missing:
+        raise TrainingError(f"{type(model).__name__}.param_groups leaves trainable parameters out: "
+                            f"{', '.join(missing[:5])}")
+    return groups
 
 
 def _find_resume(out_dir: Path) -> Path | None:
@@ -329,8 +371,10 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
     if channels_last:
         model.to(memory_format=torch.channels_last)
 
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, eps=config.eps)
-    scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=config.lr, total_steps=config.iters,
+    groups = parameter_groups(model, config.lr, config.weight_decay)
+    optimizer = torch.optim.AdamW(groups, lr=config.lr, weight_decay=config.weight_decay, eps=config.eps)
+    peaks = [g.get("lr", config.lr) for g in optimizer.param_groups]  # OneCycle peaks at each group's own rate
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=peaks, total_steps=config.iters,
                                                     pct_start=config.pct_start, anneal_strategy="cos",
                                                     cycle_momentum=False)
     scaler = torch.amp.GradScaler("cuda", enabled=config.amp == "fp16")
@@ -394,7 +438,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
                 log.write({"iter": iteration + 1, "loss": None, "error": "non-finite loss", "time": time.time()})
                 raise TrainingError(f"non-finite loss ({mean_loss}) at iteration {iteration + 1} of {config.iters}; "
                                     f"training stopped, last good checkpoint: {kept or 'none'}")
-            optimizer_step(loss, model, optimizer, scaler, config.clip_value)
+            optimizer_step(loss, model, optimizer, scaler, config.clip_value, config.clip_mode, config.max_norm)
             lr = scheduler.get_last_lr()[0]
             scheduler.step()
             done, last_loss = iteration + 1, mean_loss

@@ -53,7 +53,7 @@ def collate(samples: Sequence[dict]) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Training augmentation (reference/protocol.md): pad-or-crop first, then photometric work on the crop only.
+# Training augmentation (reference/protocol.md): photometric work on the full image, then pad-or-crop.
 # ---------------------------------------------------------------------------------------------------------
 
 IMAGE_KEYS = ("left", "right")
@@ -301,16 +301,18 @@ def build_train_transform(crop: tuple[int, int] | None = (352, 640), jitter: boo
                           asymmetric_prob: float = 0.2, erase_prob: float = 0.5,
                           brightness=(0.6, 1.4), contrast=(0.6, 1.4), saturation=(0.6, 1.4), hue: float = 0.159,
                           erase_boxes: int = 2, erase_size: tuple[int, int] = (50, 99)) -> Transform:
-    """The paper's training augmentation: pad-or-crop to `crop` (None: keep the size), colour jitter
-    (symmetric, asymmetric with `asymmetric_prob`), right-image erasing with `erase_prob`. No scaling, no flips.
+    """The paper's training augmentation: colour jitter (symmetric, asymmetric with `asymmetric_prob`),
+    right-image erasing with `erase_prob`, then pad-or-crop to `crop` (None: keep the size). No scaling, no flips.
 
-    The crop comes first so the photometric steps only touch the crop's pixels (the loader's speed).
+    The order is the released configs' (jitter → erase → crop on the full-resolution image): the contrast
+    reference and the erase fill are means over the whole image, and an erase box may land outside the later
+    crop (on large images it often does), so cropping first would erase far more often than the recipe does.
     """
     steps: list[Transform] = []
-    if crop is not None:
-        steps.append(RandomCrop(crop))
     if jitter:
         steps.append(ColorJitter(brightness, contrast, saturation, hue, asymmetric_prob))
     if erase_prob > 0:
         steps.append(RandomErase(erase_prob, erase_boxes, erase_size))
+    if crop is not None:
+        steps.append(RandomCrop(crop))
     return Compose(steps)

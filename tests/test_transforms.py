@@ -259,7 +259,7 @@ def test_train_transform_is_reproducible_by_seed():
 def test_train_transform_defaults_follow_the_paper():
     t = build_train_transform()
     assert isinstance(t, Compose)
-    crop, jitter, erase = t.transforms
+    jitter, erase, crop = t.transforms  # the released configs' order: jitter → erase → crop
     assert crop.size == (352, 640)
     assert jitter.brightness == jitter.contrast == jitter.saturation == (0.6, 1.4)
     assert jitter.hue == 0.159 and jitter.asymmetric_prob == 0.2
@@ -267,6 +267,32 @@ def test_train_transform_defaults_follow_the_paper():
     s = ramp_sample(40, 60)
     out = build_train_transform(crop=None, jitter=False, erase_prob=0)(s, np.random.default_rng(0))
     np.testing.assert_array_equal(out["left"], s["left"])
+
+
+def test_erasing_happens_on_the_full_image_before_the_crop():
+    """Erase boxes are drawn on the full-resolution right image, so some fall outside the later crop; the
+    output equals erasing the full image (fill: its full mean colour) and then cropping at the replayed offset."""
+    h, w, ch, cw = 200, 400, 32, 48
+    s = ramp_sample(h, w)
+    s["right"] = np.random.default_rng(3).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    t = build_train_transform(crop=(ch, cw), jitter=False, erase_prob=1.0)
+    mean = np.round(s["right"].reshape(-1, 3).astype(np.float64).mean(axis=0)).astype(np.uint8)
+    outside = 0
+    for seed in range(40):
+        out = t(s, np.random.default_rng(seed))
+        rng = np.random.default_rng(seed)                   # replay: erase draws first, then the crop offset
+        boxes = RandomErase(prob=1.0).boxes(rng, h, w)
+        y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        erased = s["right"].copy()
+        for y0, x0, y1, x1 in boxes:
+            erased[y0:y1, x0:x1] = mean
+        np.testing.assert_array_equal(out["right"], erased[y:y + ch, x:x + cw])
+        np.testing.assert_array_equal(out["left"], s["left"][y:y + ch, x:x + cw])
+        hits = [b for b in boxes if b[0] < y + ch and b[2] > y and b[1] < x + cw and b[3] > x]
+        if not hits:
+            outside += 1
+            np.testing.assert_array_equal(out["right"], s["right"][y:y + ch, x:x + cw])  # nothing erased in view
+    assert outside >= 20  # most draws miss a 32x48 window of a 200x400 image (cropping first would never miss)
 
 
 def test_augmented_samples_collate_into_a_batch():

@@ -106,6 +106,25 @@ class NanAfter(TinyStereo):
         return out
 
 
+class GroupedTiny(TinyStereo):
+    """TinyStereo with its own optimizer groups (as NMRF has): features at `backbone_scale` × lr without weight
+    decay, the rest at the configured values; `drop` leaves the refinement out (a broken model, for a test)."""
+
+    def __init__(self, backbone_scale: float = 0.1, drop: bool = False, **kw):
+        super().__init__(**kw)
+        self.backbone_scale, self.drop = backbone_scale, drop
+
+    def param_groups(self, lr: float, weight_decay: float):
+        groups = [{"params": self.features.parameters(), "lr": lr * self.backbone_scale, "weight_decay": 0.0}]
+        if not self.drop:
+            groups.append({"params": self.refine.parameters(), "lr": lr, "weight_decay": weight_decay})
+        return groups
+
+
+def grouped_tiny(**kw) -> GroupedTiny:
+    return GroupedTiny(**kw)
+
+
 def not_a_module():
     return "not a model"
 

@@ -8,7 +8,7 @@ import sys
 from stereo.errors import StereoError
 
 from orchestrator.cli.common import emit_json
-from orchestrator.cli.rank import add_run_arguments, model_metrics, plan_rank, run_rank
+from orchestrator.cli.rank import add_run_arguments, baselines, model_metrics, plan_rank, run_rank
 
 
 def register(subparsers) -> None:
@@ -47,7 +47,8 @@ def resolve_ranking(config, store, experiment_id: int, args) -> tuple[int, dict]
 
 
 def run_mix(config, store, experiment_id: int, args) -> tuple[int, dict]:
-    from orchestrator.plan import Planner
+    """MIX_1..MIX_K of every configured model, all from the one stored ranking (the ranking model's)."""
+    from orchestrator.plan import Plan, model_planners
     from orchestrator.ranking import mean_of
     from orchestrator.scheduler import execute, summarize
     if args.up_to > len(config.train):
@@ -59,20 +60,25 @@ def run_mix(config, store, experiment_id: int, args) -> tuple[int, dict]:
         failed = ", ".join(f"{f['dataset']} ({f['reason']})" for f in ranking["failures"]) or "none"
         raise StereoError(f"--up-to {args.up_to} is larger than the number of ranked datasets ({len(order)}); "
                           f"not ranked: {failed}")
-    planner = Planner(config)
-    plan, mixes = planner.mix_plan(order, args.up_to, ranking["ranking_id"])
+    plan, planned = Plan(), []
+    planners = model_planners(config)
+    for planner in planners:
+        model_plan, mixes = planner.mix_plan(order, args.up_to, ranking["ranking_id"])
+        plan.extend(model_plan)
+        planned += [(planner.model.display, node) for node in mixes]
     report = execute(config, store, plan, experiment_id, retry_failed=args.retry_failed, rerun=args.rerun,
                      display=not args.quiet)
     if not args.quiet:
         summarize(report, plan)
     benchmarks = [b.benchmark for b in config.benchmarks]
     rows = []
-    for node in mixes:
+    for model, node in planned:
         metrics = model_metrics(store, node.key)
-        rows.append({"k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics,
+        rows.append({"model": model, "k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics,
                      "mean": mean_of(metrics, benchmarks)})
     return max(rank_code, report.exit_code), {"ranking_id": ranking["ranking_id"], "ranking": ranking["entries"],
-                                              "mixes": rows}
+                                              "ranking_model": config.model.display,
+                                              "baselines": baselines(config, store, planners[0]), "mixes": rows}
 
 
 def run(args) -> int:
@@ -95,10 +101,12 @@ def run(args) -> int:
     else:
         labels = {b.benchmark: b.label for b in config.benchmarks}
         benchmarks = [b.benchmark for b in config.benchmarks]
-        print(f"{'mix':<8}" + "".join(f"{labels[b]:>9}" for b in benchmarks) + f"{'mean':>9}  datasets")
+        models = config.multi_model
+        print((f"{'model':<16}" if models else "") + f"{'mix':<8}" + "".join(f"{labels[b]:>9}" for b in benchmarks)
+              + f"{'mean':>9}  datasets")
         for r in outcome["mixes"]:
             vals = "".join(f"{r['metrics'][b]:9.2f}" if r["metrics"].get(b) is not None else f"{'-':>9}"
                            for b in benchmarks)
             mean = f"{r['mean']:9.2f}" if r["mean"] is not None else f"{'-':>9}"
-            print(f"MIX {r['k']:<4}{vals}{mean}  {'+'.join(r['datasets'])}")
+            print((f"{r['model']:<16}" if models else "") + f"MIX {r['k']:<4}{vals}{mean}  {'+'.join(r['datasets'])}")
     return code

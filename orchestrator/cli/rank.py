@@ -38,11 +38,23 @@ def model_metrics(store, model_key: str) -> dict[str, float | None]:
 
 def plan_rank(config):
     """Plan (datasets checked, fingerprints taken) before anything is stored or started:
-    (planner, plan, baseline node, singles)."""
-    from orchestrator.plan import Planner
-    planner = Planner(config)
+    (planner, plan, baseline node, singles) of the ranking model; with several models the plan also holds
+    every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table."""
+    from orchestrator.plan import model_planners
+    planner, *others = model_planners(config)
     plan, base, singles = planner.rank_plan()
+    for other in others:
+        plan.extend(other.baseline_plan()[0])
     return planner, plan, base, singles
+
+
+def baselines(config, store, planner) -> list[dict]:
+    """Every configured model's baseline: {"model", "node", "metrics"} (ranking model first)."""
+    out = []
+    for model in config.models:
+        node = planner.for_model(model).pretrain()
+        out.append({"model": model.display, "node": node.key, "metrics": model_metrics(store, node.key)})
+    return out
 
 
 def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
@@ -59,7 +71,9 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     ranking_id = store.add_ranking(experiment_id, entries, failures, source="measured")
     baseline = model_metrics(store, base.key)
     return report.exit_code, {"ranking_id": ranking_id, "entries": entries, "failures": failures,
-                              "baseline": {"node": base.key, "metrics": baseline}}
+                              "ranking_model": config.model.display,
+                              "baseline": {"node": base.key, "metrics": baseline},
+                              "baselines": baselines(config, store, planner)}
 
 
 def print_ranking(config, outcome: dict, stream=None) -> None:
@@ -68,13 +82,18 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
     labels = {b.benchmark: b.label for b in config.benchmarks}
     head = f"{'rank':>4}  {'dataset':<24}" + "".join(f"{labels[b]:>9}" for b in benchmarks) + f"{'mean':>9}"
     print(head, file=stream)
-    base = outcome.get("baseline", {}).get("metrics") or {}
-    if base:
+    rows = outcome.get("baselines") or [dict(outcome.get("baseline") or {}, model=None)]
+    for row in rows:
+        base = row.get("metrics") or {}
+        if not base:
+            continue
         vals = [base.get(b) for b in benchmarks]
         mean = sum(vals) / len(vals) if all(v is not None for v in vals) else None
-        print(f"{'-':>4}  {config.pretrain.label + ' (baseline)':<24}" +
-              "".join(f"{v:9.2f}" if v is not None else f"{'-':>9}" for v in vals) +
+        name = config.pretrain.label + (f" {row['model']}" if config.multi_model else " (baseline)")
+        print(f"{'-':>4}  {name:<24}" + "".join(f"{v:9.2f}" if v is not None else f"{'-':>9}" for v in vals) +
               (f"{mean:9.2f}" if mean is not None else f"{'-':>9}"), file=stream)
+    if config.multi_model:
+        print(f"ranked with {config.model.display} (the first configured model)", file=stream)
     for e in outcome["entries"]:
         print(f"{e['rank']:>4}  {e['dataset']:<24}" + "".join(f"{e['metrics'][b]:9.2f}" for b in benchmarks) +
               f"{e['mean']:9.2f}", file=stream)

@@ -38,6 +38,9 @@ def config_datasets(config: dict) -> list[DatasetInfo]:
 
 
 def _model_name(spec: Any, config: dict) -> str | None:
+    """The model a row belongs to: the label its node was planned with, else the model's name."""
+    if isinstance(spec, dict) and spec.get("model_label"):
+        return str(spec["model_label"])
     model = spec.get("model") if isinstance(spec, dict) else None
     if isinstance(model, dict) and model.get("name"):
         return str(model["name"])

@@ -68,7 +68,8 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
     """
     bench = data.benchmarks
     singles = data.of_kind("single")
-    baseline = pick_baseline(data)
+    ranked_models = data.models(singles)  # several models: the baseline row is the ranking model's own
+    baseline = pick_baseline(data, ranked_models[0] if len(ranked_models) == 1 else None)
     if not singles and baseline is None:
         return None
     ranked = rank_rows(singles, bench)
@@ -118,8 +119,12 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
 
 def mix_table(data: ReportData) -> Table | None:
     """MIX 1..K: a check-mark column per dataset (in the order the mixes add them: the ranking), then the
-    benchmarks and Mean; the best value per column bold."""
-    mixes = sorted(data.of_kind("mix"), key=lambda r: (r.k or len(r.datasets), r.imported, r.name))
+    benchmarks and Mean; the best value per column bold. Mixes of several models: grouped per model, named
+    `MIX k (model)`."""
+    models = data.models(data.of_kind("mix"))
+    rank_of = {m: i for i, m in enumerate(models)}
+    mixes = sorted(data.of_kind("mix"), key=lambda r: (rank_of.get(r.model, 0), r.k or len(r.datasets), r.imported,
+                                                        r.name))
     if not mixes:
         return None
     bench = data.benchmarks
@@ -132,7 +137,8 @@ def mix_table(data: ReportData) -> Table | None:
     for r in mixes:
         k = r.k or len(r.datasets)
         ticks = [Cell(text="✓") if d in r.datasets else Cell(text="") for d in order]
-        table.rows.append(Row([_name(f"MIX {k}", r), *ticks, *_metric_cells(r, bench)]))
+        name = f"MIX {k}" + (f" ({r.model})" if len(models) > 1 and not r.imported else "")
+        table.rows.append(Row([_name(name, r), *ticks, *_metric_cells(r, bench)]))
     _style_columns(table.rows, 1 + len(order), len(bench) + 1, second=False)
     table.notes += _imported_note(mixes)
     return table

@@ -1,7 +1,8 @@
 """SceneFlow (FlyingThings3D, Monkaa, Driving): frames_<pass>pass/.../{left,right}/XXXX.png, GT disparity/.../*.pfm.
 
 Root is the folder holding the three subsets (or one subset itself). params: `subsets` (list, default all
-present), `things_split` ("TRAIN" | "TEST", FlyingThings3D only; default both). GT >= 512 px is invalid.
+present), `things_split` ("TRAIN" | "TEST", FlyingThings3D only; default both; the paper's pre-training uses
+TRAIN only). GT >= 512 px is invalid.
 """
 from __future__ import annotations
 
@@ -10,10 +11,12 @@ from pathlib import Path
 from stereo.datasets import register_family
 from stereo.datasets.base import DatasetOptions, SampleFiles
 from stereo.datasets.families.common import GroundTruth, NativeFamily, check_pass, find, valid_positive
+from stereo.errors import DatasetError
 from stereo.io import read_pfm
 
 SUBSETS = ("FlyingThings3D", "Monkaa", "Driving")
 MAX_DISP = 512.0
+THINGS_SPLITS = ("TRAIN", "TEST")
 
 
 @register_family
@@ -28,6 +31,9 @@ class SceneFlow(NativeFamily):
         if not subsets and (root / frames).is_dir():
             subsets = [(root.name, root)]  # root is one subset folder
         split = options.params.get("things_split")
+        if split is not None and split not in THINGS_SPLITS:
+            raise DatasetError(self.id, f"params.things_split must be one of {', '.join(THINGS_SPLITS)}, "
+                                        f"got {split!r}")
         for label, base in subsets:
             pattern = f"{split}/**/left/*.png" if split and label == "FlyingThings3D" else "**/left/*.png"
             for left in find(base / frames, pattern):
