@@ -10,13 +10,25 @@ revision: 0          # change to recompute everything on purpose (the key of eve
 seed: 0
 protocol: stereo-anything
 
+# NMRF-Stereo on a Swin-T backbone: the model the paper ranks datasets with (its SF baseline, 13.99, is this model).
+# Its recipe per node kind, and where each value comes from: docs/RECIPE.md.
 model:
-  name: lightstereo-l
+  name: nmrf-swint
   args: {}
   # An external code base instead (OpenStereo, your own): both templates, argument lists with placeholders
   # {train_list} {init} {iters} {out} / {images_list} {pred_dir} {checkpoint}.
   # train_command: [python, tools/train.py, --list, "{train_list}", --init, "{init}", --iters, "{iters}", --out, "{out}"]
   # predict_command: [python, tools/predict.py, --ckpt, "{checkpoint}", --list, "{images_list}", --out, "{pred_dir}"]
+
+# The paper's model ablation (SF-only vs MIX per model) as one experiment: replace `model:` by a list. The first
+# model ranks the datasets (`rank` fine-tunes it once per dataset); every model gets its own SceneFlow baseline
+# and, from that one ranking, its own MIX_1..MIX_K (`mix --up-to K`); the report's strategy table shows each
+# model's SF-only and best-mix rows with the change. A model may bring its own SceneFlow checkpoint.
+# models:
+#   - {name: nmrf-swint, label: NMRF-SwinT}
+#   - {name: lightstereo-s, label: LightStereo-S}
+#   - {name: lightstereo-m, label: LightStereo-M}
+#   - {name: lightstereo-l, label: LightStereo-L, pretrain: {checkpoint: checkpoints/lightstereo_l_sceneflow.ckpt}}
 
 pretrain:
   label: SF

@@ -56,6 +56,27 @@ def test_paper_configuration_trains_final_pass_and_flyingthings_train_only():
     assert (trainers["pretrain"].lr, trainers["finetune"].lr) == (1e-3, 5e-4)
 
 
+def test_paper_configuration_ranks_with_nmrf_and_its_ablation_example_is_valid(tmp_path):
+    from orchestrator.plan import check_runnable
+
+    text = (REPO / "experiments.yaml").read_text()
+    config = load_config(REPO / "experiments.yaml")
+    assert config.model.name == "nmrf-swint" and not config.multi_model
+    check_runnable(config)                                     # a registered model, known training options
+    # the commented model-ablation block, uncommented, is a valid configuration of four models
+    lines = text.splitlines()
+    start = lines.index("# models:")
+    block = [lines[start][2:]] + [line[2:] for line in lines[start + 1:] if line.startswith("#   - ")]
+    data = yaml.safe_load(text)
+    del data["model"]
+    data.update(yaml.safe_load("\n".join(block)))
+    (tmp_path / "ablation.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    ablation = load_config(tmp_path / "ablation.yaml")
+    check_runnable(ablation)
+    assert [m.display for m in ablation.models] == ["NMRF-SwinT", "LightStereo-S", "LightStereo-M", "LightStereo-L"]
+    assert ablation.model.name == "nmrf-swint" and ablation.models[3].pretrain_checkpoint.name.endswith(".ckpt")
+
+
 def test_things_split_keeps_flyingthings3d_train(tmp_path):
     write_sceneflow(tmp_path)
     things = tmp_path / "FlyingThings3D"
