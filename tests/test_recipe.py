@@ -234,3 +234,32 @@ def test_model_ablation_runs_as_one_experiment_and_fills_the_strategy_table(tmp_
     assert main(["--config", str(cfg), "mix", "--up-to", "1", "--quiet", "--json"]) == 0
     again = json.loads(capsys.readouterr().out)
     assert [m["node"] for m in again["mixes"]] == [m["node"] for m in out["mixes"]]
+
+
+def test_report_tables_of_two_models_keep_each_models_rows_apart():
+    """Hand-made rows: the ranking model A has the single runs; B only its baseline and mix. The single table's
+    baseline is A's (not B's, though B's row comes first), the mix table names each model's mixes, and the
+    strategy table's deltas are mix − baseline per model: A (2−10, 4−20) = (−8, −16), B (6−8, 9−12) = (−2, −3)."""
+    from orchestrator.report.figures import default_runs
+    from orchestrator.report.markdown import render_table
+    from orchestrator.report.model import ReportData, ResultRow
+    from orchestrator.report.tables import mix_table, pick_baseline, single_table, strategy_table
+
+    bench = ["kitti15", "eth3d"]
+    rows = [ResultRow("SF [B]", "baseline", ["SceneFlow"], dict(kitti15=8.0, eth3d=12.0), model="B"),
+            ResultRow("SF [A]", "baseline", ["SceneFlow"], dict(kitti15=10.0, eth3d=20.0), model="A"),
+            ResultRow("alpha [A]", "single", ["alpha"], dict(kitti15=3.0, eth3d=5.0), model="A"),
+            ResultRow("MIX 1 [B]", "mix", ["alpha"], dict(kitti15=6.0, eth3d=9.0), k=1, model="B"),
+            ResultRow("MIX 1 [A]", "mix", ["alpha"], dict(kitti15=2.0, eth3d=4.0), k=1, model="A")]
+    data = ReportData(experiment="ablation", protocol="stereo-anything", benchmarks=bench, rows=rows)
+    assert data.ranking_model() == "A" and pick_baseline(data).name == "SF [A]"
+    single = render_table(single_table(data))
+    assert "| SF | 10.00 | 20.00 | 15.00 |" in single and "8.00" not in single
+    mixes = mix_table(data)
+    assert [r.cells[0].text for r in mixes.rows] == ["MIX 1 (A)", "MIX 1 (B)"]
+    strategy = [r for r in strategy_table(data).rows if r.kind == "delta"]
+    assert [[c.delta for c in r.cells[1:]] for r in strategy] == [[-8.0, -16.0, -12.0], [-2.0, -3.0, -2.5]]
+    assert default_runs(data) == []                            # no stored predictions: nothing to show
+    one = ReportData(experiment="one", protocol="stereo-anything", benchmarks=bench,
+                     rows=[r for r in rows if r.model == "A"])
+    assert one.ranking_model() is None and [r.cells[0].text for r in mix_table(one).rows] == ["MIX 1"]

@@ -62,9 +62,9 @@ def disparity_histograms(datasets: list[DatasetInfo], stem: Path, formats=("png"
 
 
 def mix_curve(data: ReportData, stem: Path, formats=("png",)) -> list[Path]:
-    """Error of MIX_k against k: one line per benchmark and a thick one for the mean (measured mixes only);
-    the baseline's mean as a dashed reference."""
-    mixes = sorted((r for r in data.of_kind("mix", imported=False)), key=lambda r: r.k or len(r.datasets))
+    """Error of MIX_k against k: one line per benchmark and a thick one for the mean (measured mixes of the
+    ranking model only); the baseline's mean as a dashed reference."""
+    mixes = sorted(data.of_ranking_model(data.of_kind("mix", imported=False)), key=lambda r: r.k or len(r.datasets))
     if not mixes:
         return []
     ks = [r.k or len(r.datasets) for r in mixes]
@@ -109,7 +109,7 @@ def default_runs(data: ReportData, limit: int = 3) -> list[str]:
     if base is not None and not base.imported and base.name in predicted:
         names.append(base.name)
     for kind in ("single", "mix"):
-        rows = [r for r in data.of_kind(kind, imported=False) if r.name in predicted]
+        rows = [r for r in data.of_ranking_model(data.of_kind(kind, imported=False)) if r.name in predicted]
         ranked = [s for s in rank_rows(rows, data.benchmarks) if s.rank]
         if ranked:
             names.append(ranked[0].row.name)

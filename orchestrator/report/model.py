@@ -133,6 +133,21 @@ class ReportData:
     def of_kind(self, kind: str, *, imported: bool | None = None) -> list[ResultRow]:
         return [r for r in self.rows if r.kind == kind and (imported is None or r.imported == imported)]
 
+    def ranking_model(self) -> str | None:
+        """The model the single-dataset runs (the ranking) belong to, when the experiment measured several
+        models; None with one model (then every row is its)."""
+        models = self.models()
+        if len(models) < 2:
+            return None
+        ranked = self.models(self.of_kind("single"))
+        return ranked[0] if len(ranked) == 1 else models[0]
+
+    def of_ranking_model(self, rows: list[ResultRow]) -> list[ResultRow]:
+        """`rows` of the ranking model (imported rows kept); all of them with one model. Tables and figures
+        that show one model's rows (baseline, single runs, the mix curve) use it."""
+        model = self.ranking_model()
+        return rows if model is None else [r for r in rows if r.imported or r.model == model]
+
     def models(self, rows: list[ResultRow] | None = None) -> list[str]:
         """The models of measured runs (of `rows`, default this experiment's), in first-seen order."""
         seen: list[str] = []

@@ -32,8 +32,9 @@ def rank_rows(rows: list[ResultRow], benchmarks: list[str]) -> list[RankedRow]:
 
 
 def pick_baseline(data: ReportData, model: str | None = None) -> ResultRow | None:
-    """The baseline row: a measured one (of `model` when given) before an imported one."""
-    rows = [r for r in data.of_kind("baseline") if model is None or r.model == model or r.imported]
+    """The baseline row: a measured one (of `model` when given, else of the ranking model) before an imported one."""
+    rows = data.of_kind("baseline")
+    rows = data.of_ranking_model(rows) if model is None else [r for r in rows if r.model == model or r.imported]
     rows.sort(key=lambda r: r.imported)
     return rows[0] if rows else None
 
@@ -68,8 +69,7 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
     """
     bench = data.benchmarks
     singles = data.of_kind("single")
-    ranked_models = data.models(singles)  # several models: the baseline row is the ranking model's own
-    baseline = pick_baseline(data, ranked_models[0] if len(ranked_models) == 1 else None)
+    baseline = pick_baseline(data)
     if not singles and baseline is None:
         return None
     ranked = rank_rows(singles, bench)
@@ -122,6 +122,7 @@ def mix_table(data: ReportData) -> Table | None:
     benchmarks and Mean; the best value per column bold. Mixes of several models: grouped per model, named
     `MIX k (model)`."""
     models = data.models(data.of_kind("mix"))
+    models.sort(key=lambda m: m != data.ranking_model())  # the ranking model's mixes first
     rank_of = {m: i for i, m in enumerate(models)}
     mixes = sorted(data.of_kind("mix"), key=lambda r: (rank_of.get(r.model, 0), r.k or len(r.datasets), r.imported,
                                                         r.name))
@@ -190,6 +191,7 @@ def strategy_table(data: ReportData) -> Table | None:
     bench = data.benchmarks
     runs = data.model_runs or data.rows
     models = data.models(runs)
+    models.sort(key=lambda m: m != data.ranking_model())  # the ranking model first
     if len(models) < 2:
         return None
     columns = ["Model", *[data.label(b) for b in bench], "Mean"]
