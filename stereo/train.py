@@ -37,9 +37,11 @@ from stereo.memory import init_loader_worker, keep_freed_memory
 from stereo.models import canonical_name, create_model, load_checkpoint, load_into, load_weights
 from stereo.models.checkpoint import atomic_torch_save, model_state
 from stereo.models.loss import sequence_loss
-from stereo.transforms import collate
+from stereo.superpixels import LABEL_KEY as SUPERPIXELS, AddSuperpixels
+from stereo.transforms import Compose, collate
 
 LAST, FINAL, LOG = "last.pt", "final.pt", "log.jsonl"
+SUPERPIXEL_CACHE = "superpixel-cache"  # default cache of LSC labels, beside the run folder
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 CLIP_MODES = ("value", "norm", "none")
 
@@ -209,7 +211,8 @@ def _training_transform(config: TrainConfig):
 
 def _loss(model, output, batch, max_disp):
     if callable(getattr(model, "loss", None)):
-        return model.loss(output, batch["disp"], batch["valid"])
+        extra = {SUPERPIXELS: batch[SUPERPIXELS]} if getattr(model, "needs_superpixels", False) else {}
+        return model.loss(output, batch["disp"], batch["valid"], **extra)
     return sequence_loss(output, batch["disp"], batch["valid"], max_disp=max_disp,
                          weights=getattr(model, "loss_weights", None))
 
@@ -217,7 +220,7 @@ def _loss(model, output, batch, max_disp):
 def compute_loss(runner, bare, batch: dict, device, max_disp: float, autocast, channels_last: bool) -> torch.Tensor:
     """Forward one collated batch (under `autocast`) and return the model's own loss or the default one."""
     left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
-    target = {k: batch[k].to(device, non_blocking=True) for k in ("disp", "valid")}
+    target = {k: batch[k].to(device, non_blocking=True) for k in ("disp", "valid", SUPERPIXELS) if k in batch}
     if channels_last:
         left = left.contiguous(memory_format=torch.channels_last)
         right = right.contiguous(memory_format=torch.channels_last)
@@ -327,25 +330,26 @@ def _tensorboard(out_dir: Path, enabled: bool):
 # --- the loop -----------------------------------------------------------------------------------------------
 
 def train(config: TrainConfig, dataset, out_dir, progress: Callable[[int, int, float], None] | None = None,
-          transform=None) -> TrainResult:
+          transform=None, superpixel_cache=None) -> TrainResult:
     """Train (or resume) one model; returns the final checkpoint `out_dir/final.pt`.
 
     `dataset` follows the StereoDataset interface; its augmentation is set here to `transform` (default:
     `build_train_transform(crop=config.crop, **config.augment)`). `progress(done, total, loss)` is called after
     every iteration on rank 0. Rerunning with the same `out_dir` resumes from its last checkpoint (or returns
-    at once when `final.pt` is complete).
+    at once when `final.pt` is complete). Models with `needs_superpixels` get LSC labels of each left image,
+    cached in `superpixel_cache` (default: `out_dir/../superpixel-cache`, never the dataset root).
     """
     out_dir = Path(out_dir)
     use_cuda = torch.cuda.is_available() and (config.device is None or str(config.device).startswith("cuda"))
     info = distributed.setup(use_cuda)
     try:
         with torch.random.fork_rng(devices=[torch.cuda.current_device()] if use_cuda else []):
-            return _train(config, dataset, out_dir, progress, transform, info, use_cuda)
+            return _train(config, dataset, out_dir, progress, transform, info, use_cuda, superpixel_cache)
     finally:
         distributed.cleanup(info)
 
 
-def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> TrainResult:
+def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superpixel_cache=None) -> TrainResult:
     config.validate(info.world_size)
     device = torch.device(config.device or (f"cuda:{info.local_rank}" if use_cuda else "cpu"))
     if config.amp and device.type != "cuda":
@@ -397,7 +401,10 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda) -> Tra
             model, device_ids=[device.index] if device.type == "cuda" else None)
     runner = torch.compile(model) if config.compile else model
 
-    data = dataset.with_transform(transform if transform is not None else _training_transform(config))
+    transform = transform if transform is not None else _training_transform(config)
+    if getattr(bare, "needs_superpixels", False):  # labels of the full-resolution left image, cut with the crop
+        transform = Compose([AddSuperpixels(superpixel_cache or out_dir.parent / SUPERPIXEL_CACHE), transform])
+    data = dataset.with_transform(transform)
     sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, config.iters, info.rank, info.world_size)
     if config.workers == 0:
         keep_freed_memory()  # the main process decodes: same allocator setting as the workers get

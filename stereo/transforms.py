@@ -41,8 +41,8 @@ def denormalize(t: torch.Tensor) -> np.ndarray:
 
 def collate(samples: Sequence[dict]) -> dict:
     """Stack same-sized samples into a batch: left/right normalised B×3×H×W, disp B×1×H×W float32,
-    valid/nocc B×1×H×W bool, name list."""
-    return {
+    valid/nocc B×1×H×W bool, name list; `super_pixel_label` B×1×H×W int32 when every sample has one."""
+    batch = {
         "left": normalize(np.stack([s["left"] for s in samples])),
         "right": normalize(np.stack([s["right"] for s in samples])),
         "disp": torch.from_numpy(np.stack([s["disp"] for s in samples]))[:, None],
@@ -50,6 +50,9 @@ def collate(samples: Sequence[dict]) -> dict:
         "nocc": torch.from_numpy(np.stack([s["nocc"] for s in samples]))[:, None],
         "name": [s["name"] for s in samples],
     }
+    if all("super_pixel_label" in s for s in samples):
+        batch["super_pixel_label"] = torch.from_numpy(np.stack([s["super_pixel_label"] for s in samples]))[:, None]
+    return batch
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -57,6 +60,8 @@ def collate(samples: Sequence[dict]) -> dict:
 # ---------------------------------------------------------------------------------------------------------
 
 IMAGE_KEYS = ("left", "right")
+# What padding puts into per-pixel arrays other than images (replicated) and masks (False); default 0.
+PAD_VALUES = {"super_pixel_label": -1}
 # ITU-R 601 luma, the grey that torchvision's contrast and saturation blend towards.
 GREY_WEIGHTS = np.array([0.2989, 0.587, 0.114])
 _GREY_ROWS = np.concatenate([np.tile(GREY_WEIGHTS, (3, 1)), np.zeros((3, 1))], axis=1)  # 3×4: grey(x) per channel
@@ -83,7 +88,8 @@ class RandomCrop:
 
     Where the image is smaller than the crop along an axis, the sample is padded instead, placed at a random
     offset inside the H×W canvas: images are edge-replicated (as the evaluation protocol pads them), `disp` is
-    padded with 0 and `valid`/`nocc` with False, so padded pixels never supervise. Left and right share the
+    padded with 0 and `valid`/`nocc` with False, so padded pixels never supervise (other arrays: `PAD_VALUES`,
+    e.g. super-pixel labels −1). Left and right share the
     offset, hence disparities stay correct. Per-pixel arrays are those whose first two dimensions equal the
     image size; everything else passes through. A pure crop returns views of the input (no copy: the loader
     decodes a fresh sample per item, and the later steps write new arrays).
@@ -104,7 +110,7 @@ class RandomCrop:
         out = dict(sample)
         for key, arr in sample.items():
             if isinstance(arr, np.ndarray) and arr.shape[:2] == (h, w):
-                out[key] = _crop_or_pad(arr, y, x, ch, cw, replicate=key in IMAGE_KEYS)
+                out[key] = _crop_or_pad(arr, y, x, ch, cw, replicate=key in IMAGE_KEYS, fill=PAD_VALUES.get(key, 0))
         return out
 
     def __repr__(self) -> str:
@@ -117,7 +123,7 @@ def _offset(rng: np.random.Generator, size: int, crop: int) -> int:
     return -int(rng.integers(0, crop - size + 1))
 
 
-def _crop_or_pad(arr: np.ndarray, y: int, x: int, ch: int, cw: int, replicate: bool) -> np.ndarray:
+def _crop_or_pad(arr: np.ndarray, y: int, x: int, ch: int, cw: int, replicate: bool, fill=0) -> np.ndarray:
     y0, x0 = max(y, 0), max(x, 0)
     part = arr[y0:y0 + ch, x0:x0 + cw]
     top, left = max(-y, 0), max(-x, 0)
@@ -129,7 +135,7 @@ def _crop_or_pad(arr: np.ndarray, y: int, x: int, ch: int, cw: int, replicate: b
         out[top:top + part.shape[0], left:left + part.shape[1]] = part
         return out
     border = cv2.BORDER_REPLICATE if replicate else cv2.BORDER_CONSTANT
-    return cv2.copyMakeBorder(np.ascontiguousarray(part), top, bottom, left, right, border, value=0)
+    return cv2.copyMakeBorder(np.ascontiguousarray(part), top, bottom, left, right, border, value=fill)
 
 
 class ColorJitter:

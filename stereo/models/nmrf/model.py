@@ -13,6 +13,8 @@ from stereo.models import register_model
 from stereo.models.nmrf.backbone import SwinAdaptor
 from stereo.models.nmrf.inference import Inference, InferenceLayer
 from stereo.models.nmrf.layers import MLP, init_linear_and_norm
+from stereo.models.nmrf.loss import nmrf_loss
+from stereo.models.nmrf.optim import param_groups
 from stereo.models.nmrf.proposal import DPN, correlation_volume
 from stereo.models.nmrf.refinement import Refinement, RefinementLayer
 
@@ -34,6 +36,8 @@ def _unfold_blocks(x: torch.Tensor, H: int, W: int, s: int) -> torch.Tensor:
 
 class NMRF(nn.Module):
     """NMRF-Stereo with a Swin-T backbone (OpenStereo's NMRF-SwinT SceneFlow configuration)."""
+
+    needs_superpixels = True  # the trainer passes `super_pixel_label` (LSC labels of the left crop) to `loss`
 
     def __init__(self, num_proposals: int = 4, max_disp: int = 320, num_infer_layers: int = 5,
                  num_refine_layers: int = 5, infer_embed_dim: int = 128, infer_n_heads: int = 4, mlp_ratio: float = 4,
@@ -134,6 +138,15 @@ class NMRF(nn.Module):
         """Our contract: eval → B×1×H×W disparity; train → upstream's dict (what `loss` needs)."""
         out = self.predict(left, right)
         return out if self.training else out["disp"].unsqueeze(1)
+
+    def loss(self, output: dict, disp: torch.Tensor, valid: torch.Tensor,
+             super_pixel_label: torch.Tensor | None = None) -> torch.Tensor:
+        """Upstream's weighted loss (`stereo.models.nmrf.loss`); supervision 0 < gt < `loss_max_disp`."""
+        return nmrf_loss(output, disp, valid, super_pixel_label, max_disp=self.loss_max_disp)
+
+    def param_groups(self, lr: float, weight_decay: float) -> list[dict]:
+        """Upstream's optimizer groups (`stereo.models.nmrf.optim`): no weight decay on relative-position tables."""
+        return param_groups(self, lr, weight_decay)
 
 
 @register_model("nmrf-swint", description="NMRF-Stereo, Swin-T backbone (OpenStereo nmrf_swint_sceneflow), "
