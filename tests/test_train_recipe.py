@@ -1,6 +1,8 @@
 """The recipe's trainer options: gradient clipping by value or by norm, and a model's own optimizer groups."""
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -78,3 +80,18 @@ def test_models_without_groups_get_one_group_and_incomplete_groups_are_refused()
     assert len(group["params"]) == 2 and "lr" not in group     # the optimizer's own lr and weight decay apply
     with pytest.raises(TrainingError, match="leaves trainable parameters out: refine"):
         parameter_groups(GroupedTiny(max_disp=8, drop=True), 1e-3, 1e-5)
+
+
+@pytest.mark.shared_data
+def test_train_command_clips_as_asked(shared_data, tmp_path, capsys):
+    from orchestrator.cli import main
+
+    args = ["train", "--format", "middlebury", "--root", str(shared_data / "MiddEval3"), "--resolution", "Q",
+            "--subset", "--model", "train_toys:tiny_stereo", "--model-args", '{"max_disp": 8}', "--iters", "1",
+            "--batch-size", "1", "--crop", "32x48", "--workers", "0", "--json"]
+    assert main(args + ["--clip", "norm", "--clip-max", "2.5", "--out", str(tmp_path / "norm")]) == 0
+    saved = torch.load(json.loads(capsys.readouterr().out)["checkpoint"], weights_only=True)["config"]
+    assert (saved["clip_mode"], saved["max_norm"], saved["clip_value"]) == ("norm", 2.5, 0.1)
+    assert main(args + ["--clip", "none", "--clip-max", "1", "--out", str(tmp_path / "bad")]) == 2
+    assert "--clip-max needs --clip value or --clip norm" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -35,6 +35,11 @@ def register(subparsers) -> None:
     p.add_argument("--crop", default="352x640", metavar="HxW", help="training crop, height x width")
     p.add_argument("--lr", type=float, default=5e-4, help="peak learning rate of the OneCycle schedule")
     p.add_argument("--seed", type=int, default=0, help="run seed (data order, augmentation, initialisation)")
+    p.add_argument("--clip", choices=["value", "norm", "none"], default="value",
+                   help="gradient clipping: by value (the recipe for SceneFlow and mixes), by the total norm (the "
+                        "recipe for single-dataset fine-tunes) or none")
+    p.add_argument("--clip-max", type=float, default=None, metavar="X",
+                   help="clipping threshold (default 0.1 by value, 1.0 by norm)")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="N",
                    help="write OUT/last.pt every N iterations (0: only the final checkpoint)")
     p.add_argument("--workers", type=int, default=2, help="data loader worker processes")
@@ -94,12 +99,22 @@ def _check_model(config) -> None:
                             "evaluate it with `orchestrate evaluate --model` instead")
 
 
+def _clip_threshold(args) -> dict:
+    """--clip-max as the TrainConfig field of the chosen mode."""
+    if args.clip_max is None:
+        return {}
+    if args.clip == "none":
+        raise StereoError("--clip-max needs --clip value or --clip norm")
+    return {"clip_value" if args.clip == "value" else "max_norm": args.clip_max}
+
+
 def run(args) -> int:
     from stereo.train import TrainConfig, train
 
     config = TrainConfig(model=args.model, model_args=parse_model_args(args.model_args), iters=args.iters,
                          batch_size=args.batch_size, crop=parse_crop(args.crop), lr=args.lr, seed=args.seed,
                          init=args.init, amp=args.amp, checkpoint_every=args.checkpoint_every,
+                         clip_mode=args.clip, **_clip_threshold(args),
                          workers=args.workers, log_every=args.log_every, tensorboard=args.tensorboard,
                          compile=args.compile)
     config.validate()
