@@ -174,9 +174,11 @@ class ExecutorConfig:
 
 @dataclass(frozen=True)
 class EvaluationConfig:
-    """Evaluation settings: which benchmarks keep their predictions (for the qualitative figure)."""
+    """Evaluation settings: which benchmarks keep their predictions (for the qualitative figure), and at which
+    fractions of its schedule a fine-tune or mix is also evaluated (learning curves, `rank --budget halving`)."""
 
     save_predictions: tuple[str, ...] = ()
+    at: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -583,7 +585,11 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
     sched_in = r.mapping(top["schedule"], ("schedule",), ("pretrain", "finetune", "mix"),
                          required=("finetune", "mix") + (("pretrain",) if pretrain.dataset else ()))
     schedules = {k: _schedule(r, v, ("schedule", k), k) for k, v in sched_in.items() if v is not None}
-    ev = r.mapping(top.get("evaluation"), ("evaluation",), ("save_predictions",))
+    ev = r.mapping(top.get("evaluation"), ("evaluation",), ("save_predictions", "at"))
+    at = ev.get("at") or []
+    if not (isinstance(at, list) and all(isinstance(f, (int, float)) and not isinstance(f, bool) and 0 < f <= 1
+                                         for f in at)):
+        r.fail(("evaluation", "at"), f"expected a list of fractions of the schedule in (0, 1], got {at!r}")
     save = ev.get("save_predictions") or []
     if save is True:
         save = list(bench_ids)
@@ -606,7 +612,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
         model=models[0], models=models, pretrain=pretrain, train=train, benchmarks=benchmarks, schedules=schedules,
         protocol=protocol, seed=r.integer(top.get("seed", 0), ("seed",), minimum=0), revision=revision,
         executor=_executor(r, top.get("executor"), ("executor",)),
-        evaluation=EvaluationConfig(tuple(save)), store_url=store_url,
+        evaluation=EvaluationConfig(tuple(save), tuple(sorted({float(f) for f in at}))), store_url=store_url,
         results_dir=r.path(results, ("results",)) if results else Path("results"),
         path=path, raw=data)
 

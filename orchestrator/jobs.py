@@ -94,9 +94,35 @@ def _torch_threads() -> None:
         torch.set_num_threads(int(threads))
 
 
-@handles("pretrain", "finetune", "mix")
+def continue_from(checkpoint: str, run_dir: Path) -> None:
+    """Start this run folder from an earlier segment's checkpoint (orchestrator.segments): linked in as
+    `last.pt` unless the folder already holds a checkpoint as far or further on. Checkpoints are replaced by
+    rename, never rewritten in place, so a hard link never changes the segment's own file."""
+    import shutil
+    import torch
+    from stereo.train import FINAL, LAST
+    src = Path(checkpoint)
+
+    def iteration(path: Path) -> int:
+        return int(torch.load(path, map_location="cpu", weights_only=True).get("iteration", 0))
+
+    own = [run_dir / name for name in (FINAL, LAST) if (run_dir / name).is_file()]
+    if own and iteration(own[0]) >= iteration(src):
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = run_dir / f".{LAST}.continue"
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:  # another file system, or no hard links there
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, run_dir / LAST)
+
+
+@handles("pretrain", "finetune", "mix", "segment")
 def train_node(spec: dict, run_dir: Path) -> dict:
-    """Train (or resume) a model; a classical model without parameters is passed through untrained."""
+    """Train (or resume) a model; a classical model without parameters is passed through untrained. A segment
+    (`stop_at`) continues the previous segment's checkpoint (`resume`) and pauses at its iteration."""
     model = spec["model"]
     if spec.get("checkpoint"):
         ckpt = Path(spec["checkpoint"])
@@ -120,6 +146,9 @@ def train_node(spec: dict, run_dir: Path) -> dict:
     if unknown:
         raise TrainingError(f"schedule keys {unknown} are not training options; known: {', '.join(sorted(allowed))}")
     _torch_threads()
+    if spec.get("resume"):
+        continue_from(_input(spec, spec["resume"])["checkpoint"], run_dir)
+    schedule["stop_at"] = spec.get("stop_at")
     config = TrainConfig(model=_model_name(model), model_args=dict(model.get("args") or {}), init=init,
                          seed=int(spec.get("seed", 0)), **schedule)
     result = train(config, dataset, run_dir)

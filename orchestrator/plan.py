@@ -21,7 +21,7 @@ from stereo.errors import StereoError
 
 from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, ModelConfig
 
-KINDS = ("synth", "pretrain", "finetune", "mix", "evaluate")
+KINDS = ("synth", "pretrain", "finetune", "mix", "segment", "evaluate")
 TRAINING_KINDS = ("pretrain", "finetune", "mix")
 MODEL_ROLES = ("baseline", "single", "mix", "custom")
 
@@ -162,6 +162,8 @@ class Planner:
         self.model = model or config.model
         self._identity: dict[str, dict] = {}
         self._synth: dict[str, PlanNode] = {}
+        # fractions of a schedule at which fine-tunes and mixes are also evaluated (orchestrator.segments)
+        self.fractions: tuple[float, ...] = tuple(config.evaluation.at)
 
     def for_model(self, model: ModelConfig) -> "Planner":
         """A planner of another configured model sharing this one's dataset fingerprints and synth nodes."""
@@ -251,20 +253,24 @@ class Planner:
         return self._training("mix", f"mix:{k}", datasets, init, role="mix", label=f"MIX {k}", k=k,
                               ranking_id=ranking_id)
 
-    def evaluations(self, model: PlanNode) -> list[PlanNode]:
-        """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists."""
+    def evaluations(self, model: PlanNode, at: PlanNode | None = None) -> list[PlanNode]:
+        """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists.
+        `at`: a segment of `model` (orchestrator.segments), evaluated on its checkpoint at that iteration."""
         cfg = self.config
         out = []
         short = model.name.split(":", 1)[-1] if model.role != "mix" else self._tag(f"MIX{model.k}")
+        trained = at or model
+        step = {} if at is None else {"iteration": int(at.spec["stop_at"])}
+        where = "" if at is None else f"@{at.spec['stop_at']}"
         for b in cfg.benchmarks:
             inputs = {"kind": "evaluate", "model": model.key, "benchmark": b.benchmark, "dataset": self.identity(b),
-                      "protocol": cfg.protocol, "revision": cfg.revision}
+                      "protocol": cfg.protocol, "revision": cfg.revision, **step}
             spec = {"kind": "evaluate", "model": self.model.to_spec(), "model_label": self.model.display,
-                    "model_node": model.key, "dataset": b.to_spec(),
+                    "model_node": trained.key, "dataset": b.to_spec(),
                     "benchmark": b.benchmark, "metric": b.metric, "protocol": cfg.protocol,
-                    "save_predictions": b.benchmark in cfg.evaluation.save_predictions}
-            out.append(PlanNode(key=content_key(inputs), kind="evaluate", name=f"eval:{short}@{b.benchmark}",
-                                spec=spec, deps=[model.key], role="eval", label=f"{short}@{b.benchmark}",
+                    "save_predictions": at is None and b.benchmark in cfg.evaluation.save_predictions, **step}
+            out.append(PlanNode(key=content_key(inputs), kind="evaluate", name=f"eval:{short}{where}@{b.benchmark}",
+                                spec=spec, deps=[trained.key], role="eval", label=f"{short}{where}@{b.benchmark}",
                                 datasets=list(model.datasets),
                                 cost=0.02 * cfg.schedule("finetune").iters * cfg.schedule("finetune").batch_size,
                                 gpus=1 if cfg.executor.gpus else 0))
@@ -278,6 +284,8 @@ class Planner:
         model = plan.add(model)
         for ev in self.evaluations(model):
             plan.add(ev)
+        from orchestrator.segments import add_segments
+        add_segments(self, plan, model, self.fractions)
         return model
 
     def baseline_plan(self) -> tuple[Plan, PlanNode]:

@@ -42,6 +42,13 @@ from stereo.transforms import Compose, collate
 
 LAST, FINAL, LOG = "last.pt", "final.pt", "log.jsonl"
 SUPERPIXEL_CACHE = "superpixel-cache"  # default cache of LSC labels, beside the run folder
+
+
+def kept_checkpoint(out_dir, iteration: int) -> Path:
+    """The checkpoint `keep_at` / `stop_at` keep of iteration n: `out_dir/iter_<n>.pt` (resumable)."""
+    return Path(out_dir) / f"iter_{int(iteration)}.pt"
+
+
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 CLIP_MODES = ("value", "norm", "none")
 
@@ -74,12 +81,17 @@ class TrainConfig:
     workers: int = 2
     tensorboard: bool = False                  # also write TensorBoard events to out_dir/tb (needs tensorboard)
     device: str | None = None                  # default: cuda:LOCAL_RANK when available, else cpu
+    keep_at: tuple[int, ...] = ()              # iterations whose checkpoint is kept as iter_<n>.pt
+    stop_at: int | None = None                 # pause after this iteration (iter_<n>.pt); a rerun continues
 
-    # fields that do not change the result (may differ when resuming)
-    RUNTIME_FIELDS = ("checkpoint_every", "log_every", "workers", "tensorboard", "device", "compile")
+    # fields that do not change the result (may differ when resuming): stopping at an iteration and continuing
+    # later is the same run, with the OneCycle schedule over the full `iters`
+    RUNTIME_FIELDS = ("checkpoint_every", "log_every", "workers", "tensorboard", "device", "compile", "keep_at",
+                      "stop_at")
 
     def __post_init__(self):
         self.crop = tuple(int(v) for v in self.crop)
+        self.keep_at = tuple(sorted({int(v) for v in self.keep_at}))
         self.model, self.model_args = canonical_name(self.model, self.model_args)
 
     def validate(self, world_size: int = 1) -> None:
@@ -98,6 +110,10 @@ class TrainConfig:
             problems.append(f"clip_mode must be one of {', '.join(CLIP_MODES)}, got {self.clip_mode!r}")
         if not (self.clip_value > 0 and self.max_norm > 0):
             problems.append(f"need clip_value > 0 and max_norm > 0, got {self.clip_value}, {self.max_norm}")
+        if self.stop_at is not None and not 1 <= self.stop_at <= self.iters:
+            problems.append(f"stop_at must be within 1..iters ({self.iters}), got {self.stop_at}")
+        if any(not 1 <= n <= self.iters for n in self.keep_at):
+            problems.append(f"keep_at iterations must be within 1..iters ({self.iters}), got {list(self.keep_at)}")
         if self.checkpoint_every < 0 or self.log_every < 1 or self.workers < 0:
             problems.append("checkpoint_every >= 0, log_every >= 1 and workers >= 0 are required")
         if problems:
@@ -361,9 +377,18 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
     ckpt = load_checkpoint(resume_path) if resume_path else None
     if ckpt is not None:
         _check_resumable(ckpt, config, resume_path)
+    stop = config.iters if config.stop_at is None else config.stop_at
+    if ckpt is not None and stop == config.iters:
         if ckpt.get("iteration", 0) >= config.iters and resume_path.name == FINAL:
             return TrainResult(resume_path, int(ckpt["iteration"]), float(ckpt.get("loss", math.nan)),
                                float(ckpt.get("seconds", 0.0)))
+    elif ckpt is not None and ckpt.get("iteration", 0) >= stop:
+        kept = kept_checkpoint(out_dir, stop)
+        if not kept.is_file():
+            raise TrainingError(f"{resume_path} is at iteration {ckpt['iteration']}, past stop_at={stop}, and "
+                                f"{kept.name} was not kept; use another output folder")
+        held = load_checkpoint(kept)
+        return TrainResult(kept, stop, float(held.get("loss", math.nan)), float(held.get("seconds", 0.0)))
 
     model = _build_model(config)
     if ckpt is None and config.init:
@@ -405,7 +430,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
     if getattr(bare, "needs_superpixels", False):  # labels of the full-resolution left image, cut with the crop
         transform = Compose([AddSuperpixels(superpixel_cache or out_dir.parent / SUPERPIXEL_CACHE), transform])
     data = dataset.with_transform(transform)
-    sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, config.iters, info.rank, info.world_size)
+    sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, stop, info.rank, info.world_size)
     if config.workers == 0:
         keep_freed_memory()  # the main process decodes: same allocator setting as the workers get
     loader = DataLoader(data, batch_sampler=sampler, num_workers=config.workers, collate_fn=collate,
@@ -436,7 +461,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
     window_start, window_iters = time.perf_counter(), 0
     done, tick = start, time.perf_counter()
     try:
-        for iteration, batch in zip(range(start, config.iters), loader):
+        for iteration, batch in zip(range(start, stop), loader):
             loss = compute_loss(runner, bare, batch, device, config.max_disp, autocast, channels_last)
             summed = distributed.all_reduce_sum(loss.detach().float().clone(), info)
             mean_loss = float(summed) / info.world_size
@@ -463,11 +488,21 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
                 window_start, window_iters = now, 0
             if config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.iters:
                 save(out_dir / LAST, done)
+            if done in config.keep_at and done < stop:
+                save(kept_checkpoint(out_dir, done), done)
             if progress is not None and info.is_main:
                 progress(done, config.iters, mean_loss)
     finally:
         if board is not None:
             board.close()
+    if done < config.iters:  # paused at stop_at: the kept checkpoint, and last.pt for the continuation
+        kept = kept_checkpoint(out_dir, done)
+        save(kept, done)
+        save(out_dir / LAST, done)
+        distributed.barrier(info)
+        return TrainResult(kept, done, last_loss, seconds)
     save(out_dir / FINAL, done)
+    if done in config.keep_at:
+        save(kept_checkpoint(out_dir, done), done)
     distributed.barrier(info)
     return TrainResult(out_dir / FINAL, done, last_loss, seconds)

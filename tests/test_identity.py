@@ -20,7 +20,10 @@ from test_pseudo_orchestrated import experiment_with_pseudo_source
 
 TRAININGS = {"pretrain", "finetune", "mix"}
 BELOW_PRETRAIN = {"pretrain", "finetune", "mix", "evaluate"}
-RUNTIME = ("workers=3", "log_every=7", "tensorboard=true", "device=cpu", "compile=true")
+RUNTIME = ("workers=3", "log_every=7", "tensorboard=true", "device=cpu", "compile=true", "keep_at=[1]", "stop_at=1")
+# plans are made with evaluations at half the schedule, so that segments (orchestrator.segments) are planned: a
+# segment is keyed by its model node and iteration, so its keys change exactly with its fine-tune's or mix's
+AT = "evaluation.at=[0.5, 1.0]"
 
 # (field changed, --set assignments, node kinds whose keys change)
 TABLE = [
@@ -54,6 +57,7 @@ TABLE = [
     ("description", ["description=another"], set()),
     ("executor", ["executor.slots=1", "executor.threads=2", "executor.lease_seconds=9", "executor.gpus=1"], set()),
     ("evaluation.save_predictions", ["evaluation.save_predictions=true"], set()),
+    ("evaluation.at", ["evaluation.at=[]"], {"segment", "evaluate"}),  # no fine-tune or mix key changes
     ("results", ["results=elsewhere"], set()),
 ]
 
@@ -65,7 +69,7 @@ def experiment(tmp_path_factory):
 
 def keys_by_kind(path: Path, overrides=()) -> dict[str, set[str]]:
     """Every node key of the rank plan and of MIX_1..MIX_2, grouped by node kind."""
-    config = load_config(path, overrides)
+    config = load_config(path, (AT, *overrides))
     planner = Planner(config)
     plan, _, _ = planner.rank_plan()
     mixes, _ = planner.mix_plan([ds.name for ds in config.train], 2, ranking_id=None)
@@ -87,7 +91,8 @@ def base_keys(experiment):
 def test_a_key_changes_exactly_with_what_decides_the_result(experiment, base_keys, field, overrides, changes):
     keys = keys_by_kind(experiment, overrides)
     changed = {kind for kind in KINDS if keys[kind] != base_keys[kind]}
-    assert changed == changes, field
+    segments = {"segment"} if changes & {"finetune", "mix"} else set()
+    assert changed == changes | segments, field
 
 
 def test_every_training_option_is_either_in_the_key_or_runtime_only():

@@ -84,6 +84,26 @@ def test_resume_after_interruption_is_bit_identical(tmp_path):
     assert again.iters == 6 and again.checkpoint == tmp_path / "cut" / "final.pt"
 
 
+def test_stopping_at_a_fraction_and_continuing_later_gives_the_uninterrupted_weights(tmp_path):
+    data = synthetic_dataset(3, 32, 64, 32)
+    full = train(tiny_config(keep_at=(2,)), data, tmp_path / "full", transform=shift_and_gain)
+    paused = train(tiny_config(stop_at=2, checkpoint_every=0), data, tmp_path / "cut", transform=shift_and_gain)
+    assert paused.iters == 2 and paused.checkpoint == tmp_path / "cut" / "iter_2.pt"
+    assert not (tmp_path / "cut" / "final.pt").exists()
+    kept = torch.load(paused.checkpoint, weights_only=True)
+    # the paused run is the full run at iteration 2 (OneCycle over all 6 iterations: same learning rate)
+    assert states_equal(kept["model_state"], torch.load(tmp_path / "full" / "iter_2.pt",
+                                                        weights_only=True)["model_state"])
+    assert kept["scheduler"]["total_steps"] == 6 and kept["iteration"] == 2
+    again = train(tiny_config(stop_at=2), data, tmp_path / "cut", transform=shift_and_gain)  # already there
+    assert again.checkpoint == paused.checkpoint and again.iters == 2
+    resumed = train(tiny_config(), data, tmp_path / "cut", transform=shift_and_gain)
+    assert resumed.iters == 6 and resumed.final_loss == full.final_loss
+    assert states_equal(final_state(tmp_path / "full")["model_state"], final_state(tmp_path / "cut")["model_state"])
+    log = [json.loads(line) for line in (tmp_path / "cut" / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in log] == [1, 2, 3, 4, 5, 6]
+
+
 def test_resuming_with_another_recipe_is_refused(tmp_path):
     data = synthetic_dataset(2, 32, 64, 32)
     train(tiny_config(iters=2), data, tmp_path, transform=shift_and_gain)

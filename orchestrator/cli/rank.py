@@ -28,6 +28,17 @@ def register(subparsers) -> None:
                     "in the store are reused: a second run costs nothing. Exit 0: all done; 1: some node failed "
                     "(the rest is stored); 2: bad configuration (nothing started).")
     add_run_arguments(p)
+    p.add_argument("--budget", choices=("full", "halving"), default="full",
+                   help="full (default): every fine-tune runs its whole schedule; halving: pause every fine-tune "
+                        "at the rungs (evaluation.at fractions below 1, else 1/eta^2 and 1/eta), stop the datasets "
+                        "whose mean is confidently (95 %% bootstrap over the benchmark images) worse than the "
+                        "K-th best, and train only the rest further; `--budget full` later continues them")
+    p.add_argument("--eta", type=float, default=3.0,
+                   help="halving's reduction factor: K = max(--keep, ceil(datasets still running / eta)) and the "
+                        "default rungs 1/eta^2, 1/eta (default 3)")
+    p.add_argument("--keep", type=int, default=3, metavar="K",
+                   help="halving never stops a dataset that may be among the best K (default 3); also the k of "
+                        "the top-k agreement with the full ranking")
     p.set_defaults(func=run)
 
 
@@ -36,12 +47,15 @@ def model_metrics(store, model_key: str) -> dict[str, float | None]:
     return {e.benchmark: e.value for e in store.evaluations(model_keys=[model_key])}
 
 
-def plan_rank(config):
+def plan_rank(config, fractions=()):
     """Plan (datasets checked, fingerprints taken) before anything is stored or started:
     (planner, plan, baseline node, singles) of the ranking model; with several models the plan also holds
-    every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table."""
+    every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
+    `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
+    rungs; a paused run's stored segments)."""
     from orchestrator.plan import model_planners
     planner, *others = model_planners(config)
+    planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
     plan, base, singles = planner.rank_plan()
     for other in others:
         plan.extend(other.baseline_plan()[0])
@@ -58,22 +72,45 @@ def baselines(config, store, planner) -> list[dict]:
 
 
 def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
-    """Run the rank plan and store its ranking; returns (exit code, {"ranking_id", "entries", "failures"})."""
+    """Run the rank plan and store its ranking; returns (exit code, {"ranking_id", "entries", "failures",
+    "baseline", "budget"}; halving adds "rungs" and "fidelity")."""
+    from orchestrator import budget
+    if getattr(args, "budget", "full") == "halving":
+        planned = plan_rank(config, budget.rungs(config, args.eta))
+        code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
+                                           seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
+                                           display=not args.quiet)
+        planner, base = planned[0], planned[2]
+    else:
+        code, outcome = _run_full(config, store, experiment_id, args, planned)
+        planner, base = outcome.pop("planner"), outcome.pop("base")
+    ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured")
+    baseline = model_metrics(store, base.key)
+    return code, {"ranking_id": ranking_id, **outcome, "ranking_model": config.model.display,
+                  "baseline": {"node": base.key, "metrics": baseline},
+                  "baselines": baselines(config, store, planner)}
+
+
+def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, dict]:
+    """Every fine-tune to the end of its schedule (a run paused by halving continues from its last segment)."""
+    from orchestrator.budget import budget_figures, stored_fractions
     from orchestrator.ranking import measured_candidates, rank
     from orchestrator.scheduler import execute, summarize
     planner, plan, base, singles = planned or plan_rank(config)
+    paused = [f for f in stored_fractions(store, experiment_id, singles) if f not in planner.fractions]
+    if paused:
+        planner, plan, base, singles = plan_rank(config, paused)
     report = execute(config, store, plan, experiment_id, retry_failed=args.retry_failed, rerun=args.rerun,
                      display=not args.quiet)
     if not args.quiet:
         summarize(report, plan)
     benchmarks = [b.benchmark for b in config.benchmarks]
     entries, failures = rank(measured_candidates(store, config, planner, singles), benchmarks)
-    ranking_id = store.add_ranking(experiment_id, entries, failures, source="measured")
-    baseline = model_metrics(store, base.key)
-    return report.exit_code, {"ranking_id": ranking_id, "entries": entries, "failures": failures,
-                              "ranking_model": config.model.display,
-                              "baseline": {"node": base.key, "metrics": baseline},
-                              "baselines": baselines(config, store, planner)}
+    entries = [dict(e, fraction_reached=1.0) for e in entries]
+    sched = config.schedule("finetune")
+    figures = budget_figures("full", {ds.name: sched.iters for ds in config.train}, sched.iters, sched.batch_size)
+    return report.exit_code, {"entries": entries, "failures": failures, "budget": figures, "base": base,
+                              "planner": planner}
 
 
 def print_ranking(config, outcome: dict, stream=None) -> None:
@@ -94,17 +131,32 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
               (f"{mean:9.2f}" if mean is not None else f"{'-':>9}"), file=stream)
     if config.multi_model:
         print(f"ranked with {config.model.display} (the first configured model)", file=stream)
+    partial = any(e.get("fraction_reached", 1.0) < 1 for e in outcome["entries"])
     for e in outcome["entries"]:
+        reached = f"  (stopped at {e['fraction_reached']:.0%})" if e.get("fraction_reached", 1.0) < 1 else ""
         print(f"{e['rank']:>4}  {e['dataset']:<24}" + "".join(f"{e['metrics'][b]:9.2f}" for b in benchmarks) +
-              f"{e['mean']:9.2f}", file=stream)
+              f"{e['mean']:9.2f}{reached}", file=stream)
     for f in outcome["failures"]:
         print(f"{'x':>4}  {f['dataset']:<24}  not ranked: {f['reason']}", file=stream)
+    spent = outcome.get("budget")
+    if spent and (partial or spent["strategy"] != "full"):
+        print(f"budget {spent['strategy']}: {spent['iterations_spent']:,} of {spent['iterations_full']:,} "
+              f"iterations x batch ({spent['fraction']:.0%})", file=stream)
+    fid = outcome.get("fidelity")
+    if fid:
+        tau = "-" if fid["kendall_tau"] is None else f"{fid['kendall_tau']:.2f}"
+        print(f"against the full ranking: Kendall's tau {tau}, top-{fid['top_k']} "
+              f"{'identical' if fid['top_k_identical'] else 'different'} ({fid['top_k_overlap']} in common)",
+              file=stream)
 
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
     from orchestrator.scheduler import open_store, register_experiment
     config = load_config_from_args(args)
+    if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):
+        from orchestrator.config import ConfigError
+        raise ConfigError(f"--budget halving needs --eta > 1 and --keep >= 1 (got --eta {args.eta}, --keep {args.keep})")
     planned = plan_rank(config)
     store = open_store(config)
     try:

@@ -64,26 +64,35 @@ def _image_count(rows: list[ResultRow], benchmark: str) -> int:
     return lengths.pop() if lengths else 0
 
 
-def bootstrap(rows: list[ResultRow], benchmarks: list[str], *, n_boot: int = 1000, seed: int = 0,
-              level: float = 0.95, baseline: ResultRow | None = None) -> Bootstrap:
-    """Bootstrap `rows` (in rank order) over their per-image metrics; `baseline` gets an interval only."""
-    everyone = rows + ([baseline] if baseline is not None else [])
-    total = np.zeros((len(everyone), n_boot))
-    per_bench: list[dict[str, tuple[float, float]]] = [{} for _ in everyone]
-    complete = np.ones(len(everyone), bool)
+def replicate_means(rows: list[ResultRow], benchmarks: list[str], *, n_boot: int = 1000, seed: int = 0,
+                    level: float = 0.95) -> tuple[np.ndarray, np.ndarray, list[dict[str, tuple[float, float]]]]:
+    """The paired bootstrap itself: each row's mean over `benchmarks` in every replicate (rows × n_boot), which
+    rows were resampled on every benchmark (bool per row), and each row's per-benchmark interval at `level`."""
+    total = np.zeros((len(rows), n_boot))
+    per_bench: list[dict[str, tuple[float, float]]] = [{} for _ in rows]
+    complete = np.ones(len(rows), bool)
     lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
     for j, b in enumerate(benchmarks):
-        n = _image_count(everyone, b)
+        n = _image_count(rows, b)
         rng = np.random.default_rng([seed, j])
         counts = (rng.multinomial(n, np.full(n, 1.0 / n), size=n_boot).astype(float) if n
                   else np.zeros((n_boot, 0)))
-        reps, resampled = _replicates(everyone, b, counts)
+        reps, resampled = _replicates(rows, b, counts)
         complete &= resampled
         for i in np.flatnonzero(resampled):
             lo, hi = np.nanpercentile(reps[i], [lo_q, hi_q])
             per_bench[i][b] = (float(lo), float(hi))
         total += reps
     total /= max(len(benchmarks), 1)
+    return total, complete, per_bench
+
+
+def bootstrap(rows: list[ResultRow], benchmarks: list[str], *, n_boot: int = 1000, seed: int = 0,
+              level: float = 0.95, baseline: ResultRow | None = None) -> Bootstrap:
+    """Bootstrap `rows` (in rank order) over their per-image metrics; `baseline` gets an interval only."""
+    everyone = rows + ([baseline] if baseline is not None else [])
+    total, complete, per_bench = replicate_means(everyone, benchmarks, n_boot=n_boot, seed=seed, level=level)
+    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
     intervals: list[tuple[float, float] | None] = []
     for i in range(len(everyone)):
         if complete[i] and np.isfinite(total[i]).any():

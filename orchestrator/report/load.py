@@ -79,21 +79,27 @@ def _imported(store) -> list[ResultRow]:
             for r in store.imported()]
 
 
-def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single")) -> None:
-    """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark."""
+def image_values(store, metric_of: dict[int, str]) -> dict[int, dict[str, float]]:
+    """{evaluation id: {image: value of its metric (NaN where unscored)}} for `metric_of` {evaluation id: metric}."""
     from orchestrator.store import ImageMetric
 
-    wanted = {i: (row, ev) for i, (row, ev) in evaluations.items() if row.kind in roles}
-    values: dict[int, dict[str, float]] = {i: {} for i in wanted}
-    ids = list(wanted)
+    values: dict[int, dict[str, float]] = {i: {} for i in metric_of}
+    ids = list(metric_of)
     with store.session() as s:
         for start in range(0, len(ids), 500):
             chunk = ids[start:start + 500]
             q = select(ImageMetric.evaluation_id, ImageMetric.image, ImageMetric.metrics).where(
                 ImageMetric.evaluation_id.in_(chunk))
             for eid, image, metrics in s.execute(q):
-                v = (metrics or {}).get(wanted[eid][1].metric)
+                v = (metrics or {}).get(metric_of[eid])
                 values[eid][image] = float(v) if v is not None else np.nan
+    return values
+
+
+def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single")) -> None:
+    """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark."""
+    wanted = {i: (row, ev) for i, (row, ev) in evaluations.items() if row.kind in roles}
+    values = image_values(store, {i: ev.metric for i, (_, ev) in wanted.items()})
     for b in data.benchmarks:
         names = sorted({n for i, (_, ev) in wanted.items() if ev.benchmark == b for n in values[i]})
         if not names:

@@ -1,0 +1,204 @@
+"""Ranking on a budget: intermediate evaluations, successive halving with bootstrap confidence, its fidelity.
+
+The halving rule is checked on a hand-made store whose per-image errors make the answer plain (clearly worse,
+a tie inside the interval); the end-to-end test pauses a fine-tune, stops a dataset and continues it later,
+against an uninterrupted run of the same experiment in another store.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from orchestrator.budget import (Standing, budget_figures, budget_ranking, fidelity, halving_step, kendall_tau,
+                                 keep_count, read_standing, rungs)
+from orchestrator.cli import main
+from orchestrator.config import load_config
+from orchestrator.plan import Planner
+from orchestrator.segments import segment_iterations, segment_key, segments_of
+from orchestrator.store import DONE, Store
+
+sys.path.insert(0, str(Path(__file__).parent))
+from orchestrator_data import tiny_experiment  # noqa: E402
+
+BENCH = (("bench1", "eth3d"), ("bench2", "middlebury"))
+
+
+def test_rung_iterations_and_the_keep_count():
+    assert segment_iterations([0.1, 0.25, 0.5, 1.0], 30) == [3, 8, 15]      # round(0.25·30) = 8 (banker's: 7.5→8)
+    assert segment_iterations([0.01, 1.0], 30) == [1]
+    assert keep_count(11, 3, 3) == 4 and keep_count(6, 3, 3) == 3 and keep_count(2, 3, 3) == 3
+
+
+def test_kendall_tau_and_top_k_agree_with_a_second_method():
+    from scipy.stats import kendalltau
+    order, reference = list("BACEDF"), list("ABCDEF")
+    expected = kendalltau([reference.index(x) for x in order], range(len(order))).statistic
+    assert kendall_tau(order, reference) == pytest.approx(expected)       # (15 - 2·2) / 15
+    assert kendall_tau(order, reference) == pytest.approx(11 / 15)
+    f = fidelity(order, reference, 3)
+    assert f["top_k_identical"] is False and f["top_k_overlap"] == 3
+    assert fidelity(reference, reference, 3)["kendall_tau"] == 1.0
+
+
+def test_budget_ranking_puts_stopped_datasets_below_and_counts_the_compute():
+    def s(name, iteration, *values):
+        return Standing(dataset=name, label=name, node=name, iteration=iteration, iters=30,
+                        metrics=dict(zip(["eth3d", "middlebury"], values)))
+    # E is the best at 3 iterations, but stopped: it ranks below every dataset that ran further
+    standings = [s("A", 30, 2.0, 4.0), s("B", 30, 1.0, 2.0), s("C", 10, 5.0, 5.0), s("D", 10, 4.0, 4.0),
+                 s("E", 3, 0.5, 0.5)]
+    entries, failures = budget_ranking(standings, ["eth3d", "middlebury"])
+    assert [e["dataset"] for e in entries] == ["B", "A", "D", "C", "E"] and failures == []
+    assert [e["rank"] for e in entries] == [1, 2, 3, 4, 5]
+    assert [e["fraction_reached"] for e in entries] == [1.0, 1.0, pytest.approx(1 / 3), pytest.approx(1 / 3), 0.1]
+    figures = budget_figures("halving", {x.dataset: x.iteration for x in standings}, 30, 16)
+    assert figures == {"strategy": "halving", "iterations_spent": (30 + 30 + 10 + 10 + 3) * 16,
+                       "iterations_full": 5 * 30 * 16, "fraction": 83 / 150}
+
+
+def _hand_made_store(tmp_path, errors: dict[str, dict[str, np.ndarray]]) -> Store:
+    """A store holding, for each dataset, one done segment node (iteration 10) and its evaluations with the
+    given per-image errors, written through the store's own claim/finish path."""
+    store = Store(f"sqlite:///{tmp_path / 'hand.db'}")
+    owner = "test:1:hand"
+    for name, per_bench in errors.items():
+        seg = f"seg-{name}"
+        store.add_nodes([{"key": seg, "kind": "segment", "name": f"finetune:{name}@10", "spec": {}, "deps": []}])
+        assert store.claim(seg, owner, 60)
+        assert store.finish(seg, owner, DONE, result={"status": "ok", "outputs": {"checkpoint": "x", "iters": 10}})
+        for bench, values in per_bench.items():
+            key = f"ev-{name}-{bench}"
+            store.add_nodes([{"key": key, "kind": "evaluate", "name": key, "spec": {}, "deps": [seg]}])
+            assert store.claim(key, owner, 60)
+            images = [{"name": f"im{i:02d}", "epe": float(v)} for i, v in enumerate(values)]
+            evaluation = {"model_key": seg, "benchmark": bench, "dataset": bench, "protocol": "stereo-anything",
+                          "metric": "epe", "value": float(np.mean(values)), "mean": {"epe": float(np.mean(values))},
+                          "images": images}
+            assert store.finish(key, owner, DONE, result={"status": "ok"}, evaluation=evaluation)
+    return store
+
+
+def test_halving_rule_on_a_hand_made_store_stops_exactly_the_confidently_worse(tmp_path):
+    rng = np.random.default_rng(3)
+    difficulty = {b: rng.uniform(1, 3, 20) for b in ("eth3d", "middlebury")}
+    wiggle = np.tile([1.0, -1.0], 10)
+    errors = {
+        "A": {b: d + 0.0 for b, d in difficulty.items()},
+        "B": {b: d + 1.0 for b, d in difficulty.items()},            # the K-th best (K = 2)
+        "C": {b: d + 1.05 + wiggle for b, d in difficulty.items()},  # 0.05 worse on average, ±1 per image: a tie
+        "D": {b: d + 3.0 + 0.5 * wiggle for b, d in difficulty.items()},  # worse on every image: stopped
+        "E": {b: d + 6.0 for b, d in difficulty.items()},            # far behind: stopped
+    }
+    store = _hand_made_store(tmp_path, errors)
+    cfg = load_config(tiny_experiment(tmp_path, train=tuple("abcde"), benchmarks=BENCH))
+    datasets = {ds.name.upper(): ds for ds in cfg.train}
+    standings = [read_standing(store, cfg, datasets[n], f"seg-{n}", 10, 30) for n in errors]
+    assert all(s.error is None for s in standings)
+    c = next(s for s in standings if s.dataset == "c")
+    assert c.metrics["eth3d"] == pytest.approx(np.mean(errors["C"]["eth3d"]))
+    assert np.allclose(c.per_image["middlebury"], errors["C"]["middlebury"])   # aligned by image name
+    # K = max(keep 2, ceil(5 / eta 3) = 2) = 2: B is the K-th best; C's interval around B's holds 0, D's and E's not
+    assert halving_step(standings, ["eth3d", "middlebury"], keep=2, eta=3) == ["d", "e"]
+    # with a larger keep nothing below the 4th is examined but E, which is far behind
+    assert halving_step(standings, ["eth3d", "middlebury"], keep=4, eta=3) == ["e"]
+    assert halving_step(standings, ["eth3d", "middlebury"], keep=5, eta=3) == []
+    # without per-image metrics nothing can be shown worse: everybody is kept
+    bare = [Standing(s.dataset, s.label, s.node, s.iteration, s.iters, metrics=s.metrics) for s in standings]
+    assert halving_step(bare, ["eth3d", "middlebury"], keep=2, eta=3) == []
+
+
+def test_default_rungs_follow_eta_unless_evaluation_at_is_configured(tmp_path):
+    cfg = load_config(tiny_experiment(tmp_path, benchmarks=BENCH))
+    assert rungs(cfg, 3) == pytest.approx([1 / 9, 1 / 3])
+    cfg = load_config(tiny_experiment(tmp_path, benchmarks=BENCH, name="at",
+                                      extra={"evaluation": {"at": [1.0, 0.5, 0.25]}}))
+    assert cfg.evaluation.at == (0.25, 0.5, 1.0) and rungs(cfg, 3) == [0.25, 0.5]
+
+
+def _run_json(argv, capsys) -> dict:
+    capsys.readouterr()
+    code = main(argv)
+    out = capsys.readouterr().out
+    assert code == 0, out
+    return json.loads(out)
+
+
+def _final_state(run_dir: Path) -> dict:
+    return torch.load(run_dir / "final.pt", weights_only=True)["model_state"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_halving_pauses_stops_and_a_full_run_continues_to_the_uninterrupted_weights(tmp_path, capsys):
+    from stereo.datasets import build_dataset
+    from stereo.evaluate import evaluate
+    from stereo.models import load_model
+
+    import yaml
+    plain = tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, name="plain")
+    at = tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, name="paused",
+                         extra={"evaluation": {"at": [0.5, 1.0]}})
+    for path in (plain, at):  # the end-point error as the headline metric: it moves with every iteration
+        data = yaml.safe_load(path.read_text())
+        for b in data["benchmarks"]:
+            b["metric"] = "epe"
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+    r1, r2 = tmp_path / "r-full", tmp_path / "r-halving"
+    full = _run_json(["--config", str(plain), "--results", str(r1), "rank", "--quiet", "--json"], capsys)
+    assert full["budget"] == {"strategy": "full", "iterations_spent": 8, "iterations_full": 8, "fraction": 1.0}
+    halved = _run_json(["--config", str(at), "--results", str(r2), "rank", "--budget", "halving", "--keep", "1",
+                        "--eta", "100", "--quiet", "--json"], capsys)
+
+    # the keys do not depend on evaluations at fractions: both plans name the same fine-tunes
+    cfg = load_config(at, overrides=())
+    planner = Planner(cfg)
+    plan, _, singles = planner.rank_plan()
+    assert {n: s.key for n, s in singles.items()} == \
+        {n: s.key for n, s in Planner(load_config(plain)).rank_plan()[2].items()}
+    assert [e["node"] for e in full["entries"]] == [singles[e["dataset"]].key for e in full["entries"]]
+
+    # one rung at iteration 2; the dataset worse on every benchmark image than the best was stopped there
+    (step,) = halved["rungs"]
+    assert step["iteration"] == 2 and step["k"] == 1
+    stopped = step["stopped"]
+    assert len(stopped) == 1, halved
+    kept = [n for n in singles if n not in stopped]
+    assert [e["dataset"] for e in halved["entries"]] == kept + stopped
+    assert [e["fraction_reached"] for e in halved["entries"]] == [1.0, 0.5]
+    assert halved["budget"] == {"strategy": "halving", "iterations_spent": 4 + 2, "iterations_full": 8,
+                                "fraction": 0.75}
+    assert halved["fidelity"] is None            # the stopped dataset's full run is not in this store
+
+    # an intermediate evaluation equals an evaluation of the same checkpoint run by hand
+    store = Store(f"sqlite:///{r2 / 'experiments.db'}")
+    seg = segment_key(singles[stopped[0]].key, 2)
+    assert [s.key for s in segments_of(plan, singles[stopped[0]].key)] == [seg]
+    checkpoint = r2 / "runs" / seg / "iter_2.pt"
+    for ev in store.evaluations(model_keys=[seg]):
+        b = cfg.benchmark(ev.benchmark)
+        by_hand = evaluate(load_model(checkpoint), build_dataset(b.format, b.root, name=b.name, **b.options),
+                           ev.benchmark, protocol=cfg.protocol)
+        assert ev.metric == "epe" and ev.value == pytest.approx(by_hand.to_dict()["mean"]["epe"], rel=1e-6)
+    assert len(store.evaluations(model_keys=[seg])) == 2
+    assert not (r2 / "runs" / singles[stopped[0]].key / "final.pt").exists()
+
+    # continuing later: the paused run trains only its remaining iterations, to the uninterrupted weights
+    again = _run_json(["--config", str(at), "--results", str(r2), "rank", "--quiet", "--json"], capsys)
+    assert [e["dataset"] for e in again["entries"]] == [e["dataset"] for e in full["entries"]]
+    continued = r2 / "runs" / singles[stopped[0]].key
+    log = [json.loads(line) for line in (continued / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in log] == [3, 4]
+    for name, node in singles.items():
+        a, b = _final_state(r1 / "runs" / node.key), _final_state(r2 / "runs" / node.key)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+    # now the full ranking is in the store: the halving ranking is measured against it
+    measured = _run_json(["--config", str(at), "--results", str(r2), "rank", "--budget", "halving", "--keep", "1",
+                          "--eta", "100", "--quiet", "--json"], capsys)
+    assert measured["fidelity"]["full_order"] == [e["dataset"] for e in full["entries"]]
+    assert measured["fidelity"]["kendall_tau"] == (1.0 if kept[0] == full["entries"][0]["dataset"] else -1.0)
+    assert measured["budget"]["iterations_spent"] == 6
