@@ -128,3 +128,92 @@ def test_missing_timm_is_a_model_error_saying_how_to_install_it():
                      "create_model('lightstereo-s')\n")
     assert result.returncode == 1
     assert "ModelError: this model needs the timm package: pip install --no-deps timm" in result.stderr
+
+
+# --- the user's path: an OpenStereo checkpoint file → `orchestrate evaluate` / the jobs of pretrain.checkpoint ---
+
+ROWS, COLS = slice(120, 376), slice(114, 626)       # the README's reference crop of MiddEval3-Q Motorcycle
+
+
+def write_reference_crop(shared_data, root):
+    """A one-scene MiddEval3 (trainingQ) holding the reference crop: 256×512 needs no padding under the
+    stereo-anything protocol, so the pair reaches the model unchanged."""
+    import cv2
+    from stereo.io import read_gray, read_image, read_pfm, write_pfm
+    scene = shared_data / "MiddEval3" / "trainingQ" / "Motorcycle"
+    out = root / "MiddEval3" / "trainingQ" / "Motorcycle"
+    out.mkdir(parents=True)
+    for name in ("im0.png", "im1.png"):
+        cv2.imwrite(str(out / name), cv2.cvtColor(read_image(scene / name)[ROWS, COLS], cv2.COLOR_RGB2BGR))
+    write_pfm(out / "disp0GT.pfm", np.ascontiguousarray(read_pfm(scene / "disp0GT.pfm")[ROWS, COLS]))
+    cv2.imwrite(str(out / "mask0nocc.png"), read_gray(scene / "mask0nocc.png")[ROWS, COLS])
+    return root / "MiddEval3"
+
+
+@pytest.fixture(scope="module")
+def openstereo_checkpoint(tmp_path_factory):
+    """LightStereo-S's rule weights saved the way OpenStereo's trainer saves them."""
+    from openstereo_reference import rule_state_dict
+    path = tmp_path_factory.mktemp("ckpt") / "checkpoint_epoch_89.pth"
+    state = rule_state_dict(create_model("lightstereo-s"), "lightstereo_s")
+    torch.save({"epoch": 89, "model_state": state, "optimizer_state": {}, "scheduler_state": {},
+                "scaler_state": None}, path)
+    return path
+
+
+@pytest.mark.shared_data
+def test_reference_crop_through_orchestrate_evaluate(shared_data, tmp_path, openstereo_checkpoint, capsys):
+    from orchestrator.cli import main
+    from stereo.io import read_image, read_pfm
+    from stereo.transforms import normalize
+    root = write_reference_crop(shared_data, tmp_path / "data")
+    left, _ = reference_inputs()
+    assert torch.equal(normalize(read_image(root / "trainingQ" / "Motorcycle" / "im0.png")), left)
+    preds = tmp_path / "preds"
+    code = main(["evaluate", "--format", "middlebury", "--root", str(root), "--resolution", "Q", "--subset",
+                 "--checkpoint", str(openstereo_checkpoint), "--model", "lightstereo-s", "--device", "cpu",
+                 "--save-predictions", str(preds), "--json"])
+    assert code == 0, capsys.readouterr().err
+    diff = difference(read_pfm(preds / "Motorcycle.pfm"), reference_output("lightstereo_s"))
+    assert diff["max"] <= MAX_MARK and diff["mean"] <= MEAN_MARK, diff
+
+
+@pytest.mark.shared_data
+def test_pretrain_checkpoint_feeds_evaluation_jobs_with_the_configured_model(shared_data, tmp_path,
+                                                                             openstereo_checkpoint):
+    from orchestrator.jobs import run_node
+    from stereo.io import read_pfm
+    root = write_reference_crop(shared_data, tmp_path / "data")
+    spec = {"kind": "evaluate", "model": {"name": "lightstereo-s", "args": {}}, "model_node": "pretrain:SF",
+            "inputs": {"pretrain:SF": {"checkpoint": str(openstereo_checkpoint), "iters": 0}},
+            "dataset": {"name": "Midd", "format": "middlebury", "root": str(root),
+                        "options": {"resolution": "Q", "subset": True}},
+            "benchmark": "middlebury", "protocol": "stereo-anything", "save_predictions": True}
+    out = run_node(spec, tmp_path / "run")
+    diff = difference(read_pfm(out["evaluation"]["predictions"]["Motorcycle"]), reference_output("lightstereo_s"))
+    assert diff["max"] <= MAX_MARK and diff["mean"] <= MEAN_MARK, diff
+    spec["model"] = {"name": "lightstereo-m", "args": {}}          # the configured model is another variant
+    with pytest.raises(ModelError, match=r"checkpoint_epoch_89.pth \(openstereo layout\) does not match model "
+                                         r"'lightstereo-m'"):
+        run_node(spec, tmp_path / "run2")
+
+
+@pytest.mark.shared_data
+def test_a_few_training_steps_on_real_sceneflow_lower_the_loss(shared_data):
+    from contextlib import nullcontext
+    from stereo.datasets import build_dataset
+    from stereo.train import compute_loss, optimizer_step
+    from stereo.transforms import collate
+    sample = build_dataset("sceneflow", shared_data / "SceneFlow")[0]
+    crop = {k: (v[150:342, 300:684] if isinstance(v, np.ndarray) and v.ndim >= 2 else v) for k, v in sample.items()}
+    batch = collate([crop])
+    torch.manual_seed(0)
+    model = create_model("lightstereo-s").train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    scaler = torch.amp.GradScaler("cuda", enabled=False)
+    losses = []
+    for _ in range(6):
+        loss = compute_loss(model, model, batch, torch.device("cpu"), 192, nullcontext(), False)
+        losses.append(float(loss.detach()))
+        optimizer_step(loss, model, optimizer, scaler, clip_value=0.1)
+    assert all(np.isfinite(losses)) and losses[-1] < 0.8 * losses[0], losses
