@@ -169,3 +169,59 @@ def write_list_dataset(root):
         lines.append(f"l{i}.png r{i}.png d{i}.pfm")
     (root / "list.txt").write_text("\n".join(lines) + "\n")
     return root / "list.txt"
+
+
+# --- orchestrate models list | import-checkpoint ---
+
+def test_models_list_json(capsys):
+    from conftest import require
+    from openstereo_reference import REFERENCE, manifest
+    require(REFERENCE.is_dir(), f"OpenStereo reference files at {REFERENCE}")
+    assert main(["models", "list", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    rows = {r["name"]: r for r in __import__("json").loads(out)["models"]}
+    assert rows["lightstereo-s"]["parameters"] == manifest("lightstereo_s")["total_parameter_count"]
+    assert rows["lightstereo-lx"]["parameters"] == manifest("lightstereo_lx")["total_parameter_count"]
+    assert rows["lightstereo-s"]["layouts"] == ["stereo", "openstereo", "state_dict"]
+    assert rows["sgbm"]["parameters"] == 0 and rows["sgbm"]["layouts"] == []
+    assert rows["corr2d-s"]["description"]
+
+
+def test_import_checkpoint_writes_our_format_with_provenance(tmp_path, capsys):
+    import hashlib
+    import json
+    source = tiny(7)
+    src = openstereo_file(tmp_path / "zoo.pth", source.state_dict(), ddp=True)
+    dst = tmp_path / "out" / "ours.pt"
+    code = main(["models", "import-checkpoint", str(src), "--model", "corr2d-s", "--model-args", json.dumps(TINY),
+                 "--out", str(dst), "--json"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads(capsys.readouterr().out)
+    expected_sha = hashlib.sha256(src.read_bytes()).hexdigest()
+    assert summary["provenance"] == {"source": str(src.resolve()), "sha256": expected_sha, "layout": "openstereo"}
+    saved = torch.load(dst, weights_only=True)
+    assert saved["model_name"] == "corr2d-s" and saved["model_args"] == TINY
+    assert saved["provenance"]["sha256"] == expected_sha
+    loaded = load_model(dst)                                   # our format: no --model needed any more
+    for k, v in source.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v), k
+
+
+@pytest.mark.parametrize("case", ["mismatch", "truncated", "exists", "unknown-model"])
+def test_import_checkpoint_bad_input_writes_nothing(tmp_path, capsys, case):
+    src = openstereo_file(tmp_path / "zoo.pth", tiny().state_dict())
+    dst = tmp_path / "ours.pt"
+    model, message = "corr2d-s", "does not match model 'corr2d-s'"        # default arguments: other shapes
+    if case == "truncated":
+        src.write_bytes(src.read_bytes()[:1000])
+        message = "zoo.pth cannot be read as weights"
+    elif case == "exists":
+        dst.write_bytes(b"keep me")
+        message = "ours.pt exists"
+    elif case == "unknown-model":
+        model, message = "nope", "unknown model 'nope'"
+    assert main(["models", "import-checkpoint", str(src), "--model", model, "--out", str(dst)]) == 2
+    assert message in capsys.readouterr().err
+    assert (dst.read_bytes() == b"keep me") if case == "exists" else not dst.exists()
+    assert not list(tmp_path.glob(".ours.pt.*"))

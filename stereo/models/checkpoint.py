@@ -178,7 +178,8 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
 
     `model_name` is the configuration's (or `--model`'s) model. Without it only our own checkpoints of a built-in
     (registered) model are loaded by their recorded name; a recorded import path is refused, never imported.
-    `model_args` default to the ones recorded in our own checkpoints ({} for foreign files).
+    `model_args` default to the ones recorded in our own checkpoints ({} for foreign files). The layout found is
+    left in `model.checkpoint_layout`.
     """
     from stereo.models import create_model, is_import_path
 
@@ -197,4 +198,5 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
         model_args = dict(obj["model_args"]) if layout == "stereo" and isinstance(obj["model_args"], dict) else {}
     model = create_model(model_name, **model_args)
     load_weights(model, state, source=f"checkpoint {path} ({layout} layout)")
+    model.checkpoint_layout = layout
     return model.eval()
