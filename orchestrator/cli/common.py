@@ -72,3 +72,15 @@ def resolve_dataset(args, **build_kw):
     from orchestrator.config import load_config_from_args
     config = load_config_from_args(args)
     return config.dataset(args.name).build(**options, **build_kw)
+
+
+def parse_model_args(text: str) -> dict:
+    """`--model-args` JSON → dict; anything but a JSON object is a ModelError quoting the text."""
+    from stereo.errors import ModelError
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"--model-args is not valid JSON ({exc.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise ModelError(f"--model-args must be a JSON object, got {text!r}")
+    return value

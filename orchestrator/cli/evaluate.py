@@ -3,11 +3,10 @@ predictions on one benchmark under a named protocol — the same code the evalua
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
-from orchestrator.cli.common import add_dataset_arguments, emit_json, progress, resolve_dataset
+from orchestrator.cli.common import add_dataset_arguments, emit_json, parse_model_args, progress, resolve_dataset
 
 EPILOG = """\
 Predictor (exactly one):
@@ -83,17 +82,6 @@ def _device(spec: str):
     return device
 
 
-def _model_args(args) -> dict:
-    from stereo.errors import ModelError
-    try:
-        model_args = json.loads(args.model_args) if args.model_args else {}
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"--model-args is not valid JSON: {exc}") from None
-    if not isinstance(model_args, dict):
-        raise ModelError("--model-args must be a JSON object")
-    return model_args
-
-
 def _predictor(args):
     """The model or prediction folder the arguments name (StereoError for a bad combination)."""
     from stereo.errors import ModelError, StereoError
@@ -105,11 +93,11 @@ def _predictor(args):
         return PredictionFolder(args.predictions)
     from stereo.models import create_model, load_model
     if args.checkpoint:
-        model_args = _model_args(args) if args.model_args else None   # None: the ones our checkpoints record
+        model_args = parse_model_args(args.model_args) if args.model_args else None   # None: the ones our checkpoints record
         return load_model(args.checkpoint, model_name=args.model, model_args=model_args)
     if not args.model:
         raise StereoError("name what to evaluate: --checkpoint C, --model sgbm or --predictions DIR")
-    model = create_model(args.model, **_model_args(args))
+    model = create_model(args.model, **(parse_model_args(args.model_args) if args.model_args else {}))
     if getattr(model, "trainable", True) and any(True for _ in model.parameters()):
         raise ModelError(f"model {args.model!r} has learned weights: give --checkpoint (only untrained baselines "
                          f"such as sgbm are evaluated without one)")

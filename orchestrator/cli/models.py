@@ -3,11 +3,10 @@ model zoo, plain state dicts) into the project's checkpoint format with their pr
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from orchestrator.cli.common import emit_json
+from orchestrator.cli.common import emit_json, parse_model_args
 from stereo.errors import ModelError
 
 LAYOUT_HELP = """\
@@ -91,18 +90,6 @@ def run_list(args) -> int:
     return 0
 
 
-def _model_args(text: str | None) -> dict | None:
-    if text is None:
-        return None
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ModelError(f"--model-args is not valid JSON ({exc.msg}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise ModelError(f"--model-args must be a JSON object, got {text!r}")
-    return value
-
-
 def run_import(args) -> int:
     from stereo.datasets.base import file_sha256
     from stereo.models import load_model, save_checkpoint
@@ -112,7 +99,7 @@ def run_import(args) -> int:
         raise ModelError(f"{dst} exists: choose another --out or give --force")
     if dst.resolve() == src.resolve():
         raise ModelError(f"--out {dst} is the source file itself")
-    model = load_model(src, model_name=args.model, model_args=_model_args(args.model_args))
+    model = load_model(src, model_name=args.model, model_args=None if args.model_args is None else parse_model_args(args.model_args))
     provenance = {"source": str(src.resolve()), "sha256": file_sha256(src), "layout": model.checkpoint_layout}
     save_checkpoint(dst, model, provenance=provenance)
     summary = {"out": str(dst), "model": model.model_name, "model_args": model.model_args,

@@ -7,11 +7,10 @@ global batch; rank 0 writes and reports).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
-from orchestrator.cli.common import add_dataset_arguments, emit_json, progress, resolve_dataset
+from orchestrator.cli.common import add_dataset_arguments, emit_json, parse_model_args, progress, resolve_dataset
 from stereo.errors import StereoError
 
 
@@ -59,16 +58,6 @@ def parse_crop(text: str) -> tuple[int, int]:
     if h < 1 or w < 1:
         raise StereoError(f"--crop {text!r}: sizes must be positive")
     return h, w
-
-
-def parse_model_args(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise StereoError(f"--model-args is not valid JSON ({exc.msg}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise StereoError(f"--model-args must be a JSON object, got {text!r}")
-    return value
 
 
 def training_dataset(args):
