@@ -230,6 +230,15 @@ def test_model_ablation_runs_as_one_experiment_and_fills_the_strategy_table(tmp_
         assert [c.value for c in mix_row.cells[1:]] == pytest.approx([*(mixed[b] for b in bench),
                                                                       sum(mixed.values()) / 2])
         assert [c.delta for c in delta_row.cells[1:3]] == pytest.approx([mixed[b] - base[b] for b in bench])
+    # the command-line report holds the strategy table and the per-model mix rows; status lists every node
+    assert main(["--config", str(cfg), "report", "--format", "markdown", "--no-figures", "--out",
+                 str(tmp_path / "report")]) == 0
+    markdown = (tmp_path / "report" / "report.md").read_text()
+    assert "Effect of the training strategy per model" in markdown
+    assert "MIX 1 (A)" in markdown and "MIX 1 (TINY)" in markdown
+    capsys.readouterr()
+    assert main(["--config", str(cfg), "status"]) == 0
+    assert "pretrain:SF[TINY]" in capsys.readouterr().out
     # a second run trains nothing and plans the same nodes
     assert main(["--config", str(cfg), "mix", "--up-to", "1", "--quiet", "--json"]) == 0
     again = json.loads(capsys.readouterr().out)
