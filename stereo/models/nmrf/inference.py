@@ -64,17 +64,23 @@ class NeighbourWindowAttention(nn.Module):
         v = to_windows(value, wh, ww, self.num_heads)
         P = wh * ww
         rpe = self.relative_position_enc_table[self.relative_position_index.view(-1)].view(P, P, self.num_heads, -1)
-        rpe = rpe.repeat_interleave(N, dim=0).repeat_interleave(N, dim=1)
-        q_embed, k_embed, v_embed = rpe.chunk(3, dim=-1)
+        q_embed, k_embed, v_embed = rpe.chunk(3, dim=-1)                   # [P, P, heads, d] per position pair
         q = q * self.scale
         q_embed = q_embed * self.scale
-        attn = q @ k.transpose(-2, -1) + torch.einsum("bhic,ijhc->bhij", q, k_embed) \
-            + torch.einsum("bhjc,ijhc->bhij", k, q_embed)
+        # The encodings depend on the two pixels, not on their candidates: the query-side term is computed per
+        # (query token, key pixel) and the key-side term per (query pixel, key token), then broadcast over the
+        # other side's N candidates (the same sums as on the T×T token grid, N times fewer products).
+        Bw, h, T, d = q.shape
+        q5, k5 = q.view(Bw, h, P, N, d), k.view(Bw, h, P, N, d)
+        by_query = torch.einsum("bhpnc,pqhc->bhpnq", q5, k_embed)          # [Bw, h, P, N, P]
+        by_key = torch.einsum("bhqmc,pqhc->bhpqm", k5, q_embed)            # [Bw, h, P, P, N]
+        attn = (q @ k.transpose(-2, -1)).view(Bw, h, P, N, P, N) + by_query.unsqueeze(-1) + by_key.unsqueeze(3)
+        attn = attn.view(Bw, h, T, T)
         if mask is not None:
-            T = attn.shape[-1]
             attn = (attn.view(B, -1, self.num_heads, T, T) + mask[None, :, None]).view(-1, self.num_heads, T, T)
         attn = F.softmax(attn, dim=-1, dtype=attn.dtype)
-        x = attn @ v + torch.einsum("bhij,ijhc->bhic", attn, v_embed)
+        per_pixel = attn.view(Bw, h, P, N, P, N).sum(dim=-1)                # attention summed over key candidates
+        x = attn @ v + torch.einsum("bhpnq,pqhc->bhpnc", per_pixel, v_embed).reshape(Bw, h, T, d)
         x = from_windows(x, B, H, W, wh, ww, N)
         if self.shift:
             x = torch.roll(x, shifts=(self.shift, self.shift), dims=(1, 2))
