@@ -89,3 +89,21 @@ def state_dict_entries(model: torch.nn.Module) -> list[tuple[str, list[int], str
 
 def manifest_entries(stem: str) -> list[tuple[str, list[int], str]]:
     return [(e["name"], list(e["shape"]), e["dtype"]) for e in manifest(stem)["state_dict"]]
+
+
+ROWS, COLS = slice(120, 376), slice(114, 626)       # the README's reference crop of MiddEval3-Q Motorcycle
+
+
+def write_reference_crop(shared_data, root):
+    """A one-scene MiddEval3 (trainingQ) holding the reference crop: 256×512 needs no padding under the
+    stereo-anything protocol, so the pair reaches the model unchanged."""
+    import cv2
+    from stereo.io import read_gray, read_image, read_pfm, write_pfm
+    scene = shared_data / "MiddEval3" / "trainingQ" / "Motorcycle"
+    out = root / "MiddEval3" / "trainingQ" / "Motorcycle"
+    out.mkdir(parents=True)
+    for name in ("im0.png", "im1.png"):
+        cv2.imwrite(str(out / name), cv2.cvtColor(read_image(scene / name)[ROWS, COLS], cv2.COLOR_RGB2BGR))
+    write_pfm(out / "disp0GT.pfm", np.ascontiguousarray(read_pfm(scene / "disp0GT.pfm")[ROWS, COLS]))
+    cv2.imwrite(str(out / "mask0nocc.png"), read_gray(scene / "mask0nocc.png")[ROWS, COLS])
+    return root / "MiddEval3"

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from conftest import REPO, require
 from openstereo_reference import (REFERENCE, apply_rule, difference, manifest, manifest_entries, reference_inputs,
-                                  reference_output, state_dict_entries)
+                                  reference_output, state_dict_entries, write_reference_crop)
 from stereo.errors import ModelError
 from stereo.models import create_model
 from train_toys import one_torch_thread  # noqa: F401 (autouse fixture)
@@ -131,24 +131,6 @@ def test_missing_timm_is_a_model_error_saying_how_to_install_it():
 
 
 # --- the user's path: an OpenStereo checkpoint file → `orchestrate evaluate` / the jobs of pretrain.checkpoint ---
-
-ROWS, COLS = slice(120, 376), slice(114, 626)       # the README's reference crop of MiddEval3-Q Motorcycle
-
-
-def write_reference_crop(shared_data, root):
-    """A one-scene MiddEval3 (trainingQ) holding the reference crop: 256×512 needs no padding under the
-    stereo-anything protocol, so the pair reaches the model unchanged."""
-    import cv2
-    from stereo.io import read_gray, read_image, read_pfm, write_pfm
-    scene = shared_data / "MiddEval3" / "trainingQ" / "Motorcycle"
-    out = root / "MiddEval3" / "trainingQ" / "Motorcycle"
-    out.mkdir(parents=True)
-    for name in ("im0.png", "im1.png"):
-        cv2.imwrite(str(out / name), cv2.cvtColor(read_image(scene / name)[ROWS, COLS], cv2.COLOR_RGB2BGR))
-    write_pfm(out / "disp0GT.pfm", np.ascontiguousarray(read_pfm(scene / "disp0GT.pfm")[ROWS, COLS]))
-    cv2.imwrite(str(out / "mask0nocc.png"), read_gray(scene / "mask0nocc.png")[ROWS, COLS])
-    return root / "MiddEval3"
-
 
 @pytest.fixture(scope="module")
 def openstereo_checkpoint(tmp_path_factory):

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from openstereo_reference import (REFERENCE, apply_rule, difference, manifest, manifest_entries, reference_inputs,
-                                  reference_output, state_dict_entries)
+                                  reference_output, rule_state_dict, state_dict_entries, write_reference_crop)
 from conftest import require
 from stereo.errors import ModelError
 from stereo.models import create_model, load_weights
@@ -62,3 +62,44 @@ def test_wrong_state_dict_is_refused_naming_keys(model):
     state["backbone.extra"] = torch.zeros(1)
     with pytest.raises(ModelError, match=r"refine_head\.layers\.2\.bias.*backbone\.extra.*dpn\.mlp\.0\.weight"):
         load_weights(model, state, source="test state")
+
+
+def _openstereo_file(path, model):
+    """The rule weights as OpenStereo's trainer saves them, here under DDP's `module.` prefix."""
+    state = {f"module.{k}": v for k, v in rule_state_dict(model, STEM).items()}
+    torch.save({"epoch": 89, "model_state": state, "optimizer_state": {}, "scheduler_state": {},
+                "scaler_state": None}, path)
+    return path
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_reference_crop_through_orchestrate_evaluate(shared_data, tmp_path, model, capsys):
+    from orchestrator.cli import main
+    from stereo.io import read_pfm
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        root = write_reference_crop(shared_data, tmp_path / "data")
+        ckpt = _openstereo_file(tmp_path / "checkpoint_epoch_89.pth", model)
+        preds = tmp_path / "preds"
+        code = main(["evaluate", "--format", "middlebury", "--root", str(root), "--resolution", "Q", "--subset",
+                     "--checkpoint", str(ckpt), "--model", "nmrf-swint", "--device", "cpu",
+                     "--save-predictions", str(preds), "--json"])
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 0, capsys.readouterr().err
+    d = difference(read_pfm(preds / "Motorcycle.pfm"), reference_output(STEM))
+    assert d["frac_gt_1e-2"] <= 0.0025 and d["p99"] <= 2e-3, d
+
+    # a wrongly shaped entry: refused naming the file and the key, exit 2, nothing predicted
+    state = torch.load(ckpt, weights_only=True)
+    state["model_state"]["module.infer_score_head.weight"] = torch.zeros(32, 128)
+    bad = tmp_path / "bad.pth"
+    torch.save(state, bad)
+    code = main(["evaluate", "--format", "middlebury", "--root", str(root), "--resolution", "Q", "--subset",
+                 "--checkpoint", str(bad), "--model", "nmrf-swint", "--device", "cpu",
+                 "--save-predictions", str(tmp_path / "bad_preds"), "--json"])
+    err = capsys.readouterr().err
+    assert code == 2 and "bad.pth" in err and "infer_score_head.weight (32, 128) vs model (64, 128)" in err, err
+    assert not (tmp_path / "bad_preds").exists()
