@@ -164,6 +164,17 @@ def test_bad_model_lists_are_refused_with_the_key(tmp_path, change, message):
         load_config(_rewrite(tiny_experiment(tmp_path), change))
 
 
+def test_an_unknown_model_in_the_list_exits_2_naming_its_entry(tmp_path, capsys):
+    from orchestrator.cli import main
+
+    path = tiny_experiment(tmp_path)
+    cfg = _rewrite(path, lambda d: d.update(models=[d.pop("model"), {"name": "no-such-net", "label": "X"}]))
+    assert main(["--config", str(cfg), "rank", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "models[1].name" in err and "unknown model 'no-such-net'" in err
+    assert not (tmp_path / "results" / "runs").exists()
+
+
 def test_several_models_need_their_own_pretrain_checkpoints(tmp_path):
     path = tiny_experiment(tmp_path)
     ckpt = tmp_path / "sf.pt"
@@ -239,6 +250,9 @@ def test_model_ablation_runs_as_one_experiment_and_fills_the_strategy_table(tmp_
     capsys.readouterr()
     assert main(["--config", str(cfg), "status"]) == 0
     assert "pretrain:SF[TINY]" in capsys.readouterr().out
+    assert main(["--config", str(cfg), "rank", "--quiet"]) == 0           # all stored: prints the table only
+    printed = capsys.readouterr().out
+    assert "SF A" in printed and "SF TINY" in printed and "ranked with A" in printed
     # a second run trains nothing and plans the same nodes
     assert main(["--config", str(cfg), "mix", "--up-to", "1", "--quiet", "--json"]) == 0
     again = json.loads(capsys.readouterr().out)
