@@ -61,6 +61,25 @@ def test_budget_ranking_puts_stopped_datasets_below_and_counts_the_compute():
                        "iterations_full": 5 * 30 * 16, "fraction": 83 / 150}
 
 
+def test_curves_are_ordered_like_the_budget_ranking_and_tabled_point_by_point():
+    from orchestrator.report.curves import Curve, curves_table, order_curves
+    from orchestrator.report.model import ReportData
+    b = ["eth3d", "middlebury"]
+    def pts(*points):
+        return [(n, {"eth3d": e, "middlebury": m}) for n, e, m in points]
+    curves = [Curve("late", "single", 30, pts((3, 9.0, 9.0), (30, 4.0, 6.0))),
+              Curve("MIX 1", "mix", 50, pts((5, 3.0, 3.0), (50, 1.0, 1.0)), k=1),
+              Curve("stopped", "single", 30, pts((3, 0.5, 0.5))),
+              Curve("best", "single", 30, pts((3, 8.0, 8.0), (30, 2.0, 2.0)))]
+    data = ReportData(experiment="x", protocol="stereo-anything", benchmarks=b, curves=order_curves(curves, b))
+    assert [c.name for c in data.curves] == ["best", "late", "stopped", "MIX 1"]
+    table = curves_table(data)
+    values = [[c.value for c in row.cells[1:]] for row in table.rows]
+    assert values[:3] == [[3.0, 0.1, 8.0, 8.0, 8.0], [30.0, 1.0, 2.0, 2.0, 2.0], [3.0, 0.1, 9.0, 9.0, 9.0]]
+    assert values[-1] == [50.0, 1.0, 1.0, 1.0, 1.0] and len(values) == 7
+    assert [row.cells[0].text for row in table.rows] == ["best", "", "late", "", "stopped", "MIX 1", ""]
+
+
 def _hand_made_store(tmp_path, errors: dict[str, dict[str, np.ndarray]]) -> Store:
     """A store holding, for each dataset, one done segment node (iteration 10) and its evaluations with the
     given per-image errors, written through the store's own claim/finish path."""
@@ -202,3 +221,26 @@ def test_halving_pauses_stops_and_a_full_run_continues_to_the_uninterrupted_weig
     assert measured["fidelity"]["full_order"] == [e["dataset"] for e in full["entries"]]
     assert measured["fidelity"]["kendall_tau"] == (1.0 if kept[0] == full["entries"][0]["dataset"] else -1.0)
     assert measured["budget"]["iterations_spent"] == 6
+
+    # the report: the learning-curve table holds the stored values, the budget table the measured figures
+    out = tmp_path / "report"
+    assert main(["--config", str(at), "--results", str(r2), "report", "--format", "json", "--out", str(out)]) == 0
+    table = json.loads((out / "learning_curves.json").read_text())
+    assert table["columns"] == ["Run", "Iteration", "Fraction", "E3D", "Midd", "Mean"]
+    stored = {}
+    for name, node in singles.items():
+        for key, n in ((segment_key(node.key, 2), 2), (node.key, 4)):
+            stored[(name, n)] = {e.benchmark: e.value for e in store.evaluations(model_keys=[key])}
+    got, run = {}, None
+    for row in table["rows"]:
+        cells = [c["value"] for c in row["cells"]]
+        run = row["cells"][0]["text"] or run
+        got[(run, int(cells[1]))] = {"eth3d": cells[3], "middlebury": cells[4]}
+        assert cells[2] == int(cells[1]) / 4 and cells[5] == pytest.approx((cells[3] + cells[4]) / 2)
+    assert got == stored
+    assert [row["cells"][0]["text"] for row in table["rows"] if row["cells"][0]["text"]] == \
+        [e["dataset"] for e in full["entries"]]                            # the legend's order: the final ranking
+    assert (out / "figures" / "learning_curves.png").is_file()
+    budget = json.loads((out / "budget.json").read_text())
+    cells = [c.get("value") for c in budget["rows"][0]["cells"]]
+    assert cells[1:5] == [6, 8, 75.0, measured["fidelity"]["kendall_tau"]]

@@ -85,6 +85,8 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         code, outcome = _run_full(config, store, experiment_id, args, planned)
         planner, base = outcome.pop("planner"), outcome.pop("base")
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured")
+    if outcome["budget"]["strategy"] != "full":  # kept apart too: the report's budget table after a full run
+        store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source=outcome["budget"]["strategy"])
     baseline = model_metrics(store, base.key)
     return code, {"ranking_id": ranking_id, **outcome, "ranking_model": config.model.display,
                   "baseline": {"node": base.key, "metrics": baseline},
@@ -156,7 +158,8 @@ def run(args) -> int:
     config = load_config_from_args(args)
     if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):
         from orchestrator.config import ConfigError
-        raise ConfigError(f"--budget halving needs --eta > 1 and --keep >= 1 (got --eta {args.eta}, --keep {args.keep})")
+        raise ConfigError(f"--budget halving needs --eta > 1 and --keep >= 1 "
+                          f"(got --eta {args.eta}, --keep {args.keep})")
     planned = plan_rank(config)
     store = open_store(config)
     try:

@@ -196,6 +196,10 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
         else:
             data.model_runs += _rows(store, other, bench, roles=("baseline", "mix"))[0]
     _groups(data)
+    from orchestrator.report.budget_table import load_budget
+    from orchestrator.report.curves import load_curves
+    data.curves = load_curves(store, exp, bench, rows)
+    data.budget = load_budget(store, exp)
     if per_image:
         _per_image(store, data, evaluations)
     if predictions:

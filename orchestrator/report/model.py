@@ -115,6 +115,8 @@ class ReportData:
     images: dict[str, list[str]] = field(default_factory=dict)
     predictions: list[Prediction] = field(default_factory=list)
     left_images: dict[tuple[str, str], Path] = field(default_factory=dict)
+    curves: list = field(default_factory=list)       # orchestrator.report.curves.Curve, final-ranking order
+    budget: dict | None = None                       # the latest halving ranking (orchestrator.report.budget_table)
 
     def label(self, benchmark: str) -> str:
         return BENCHMARK_LABELS.get(benchmark, benchmark)

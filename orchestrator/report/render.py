@@ -12,7 +12,9 @@ from pathlib import Path
 from stereo.errors import StereoError
 
 from orchestrator.report import jsonout, latex, markdown
+from orchestrator.report.budget_table import budget_table
 from orchestrator.report.confidence import single_table_bootstrap
+from orchestrator.report.curves import curves_table, learning_curves
 from orchestrator.report.datasets_table import datasets_table
 from orchestrator.report.model import ReportData
 from orchestrator.report.table import Table
@@ -59,7 +61,7 @@ def build_tables(data: ReportData, *, ci: bool = False, n_boot: int = 1000, seed
     """Every table the data can fill, in the paper's order."""
     confidence = single_table_bootstrap(data, n_boot=n_boot, seed=seed) if ci else None
     tables = [datasets_table(data), single_table(data, confidence), mix_table(data), methods_table(data),
-              strategy_table(data), *group_tables(data)]
+              strategy_table(data), *group_tables(data), curves_table(data), budget_table(data)]
     return [t for t in tables if t is not None]
 
 
@@ -76,7 +78,10 @@ def build_figures(data: ReportData, out_dir: Path, formats: tuple[str, ...],
             (figures.mix_curve(data, fig_dir / "mix_curve", formats),
              "Zero-shot error of MIX_k against k, per benchmark and the mean"),
             (figures.qualitative_grid(data, fig_dir / "qualitative", formats, runs=runs),
-             "Left image and colour-mapped predicted disparity of selected runs")):
+             "Left image and colour-mapped predicted disparity of selected runs"),
+            (learning_curves(data, fig_dir / "learning_curves", formats),
+             "Learning curves: zero-shot error against training iterations, per benchmark and the mean "
+             "(legend in the final ranking's order)")):
         out += [(p, caption) for p in paths]
     return out
 

@@ -1,0 +1,63 @@
+"""The compute a budget ranking spent and how close it came to the full ranking (`rank --budget halving`).
+
+Read from the latest halving ranking in the store (each entry carries the fraction of the fine-tune schedule
+its dataset reached) and the configured fine-tune schedule; where every dataset's full fine-tune is also in the
+report's single-dataset rows, Kendall's tau and the top-k agreement compare the two orders.
+"""
+from __future__ import annotations
+
+from orchestrator.report.table import Cell, Row, Table, text_cell
+
+TOP_K = 3
+
+
+def load_budget(store, exp) -> dict | None:
+    """{"entries", "iters", "batch"} of the experiment's latest halving ranking, or None."""
+    ranking = store.ranking(exp.id, source="halving")
+    if ranking is None or not ranking.entries:
+        return None
+    sched = ((exp.config or {}).get("schedule") or {}).get("finetune") or {}
+    return {"entries": list(ranking.entries), "failures": list(ranking.failures or []),
+            "iters": int(sched.get("iters", 0) or 0), "batch": int(sched.get("batch_size", 1) or 1)}
+
+
+def budget_summary(data) -> dict | None:
+    """The figures of `rank --budget halving --json` ("budget" and "fidelity") from the report's data."""
+    from orchestrator.budget import budget_figures, fidelity
+    from orchestrator.report.tables import rank_rows
+
+    b = data.budget
+    if not b or not b["iters"]:
+        return None
+    everyone = b["entries"] + b["failures"]
+    reached = {e["dataset"]: round(float(e.get("fraction_reached", 1.0)) * b["iters"]) for e in everyone}
+    out = {"budget": budget_figures("halving", reached, b["iters"], b["batch"]), "fidelity": None}
+    order = [e["dataset"] for e in b["entries"]]
+    singles = [r for r in data.of_ranking_model(data.of_kind("single", imported=False))
+               if r.datasets and r.datasets[0] in reached]
+    ranked = [s.row.datasets[0] for s in rank_rows(singles, data.benchmarks) if s.rank is not None]
+    if sorted(ranked) == sorted(order) and not b["failures"]:
+        out["fidelity"] = fidelity(order, ranked, TOP_K)
+    return out
+
+
+def budget_table(data) -> Table | None:
+    """One row: the compute spent against the full budget and, when measurable, the fidelity."""
+    summary = budget_summary(data)
+    if summary is None:
+        return None
+    b, f = summary["budget"], summary["fidelity"]
+    tau = f["kendall_tau"] if f else None
+    top = (("yes" if f["top_k_identical"] else "no") + f" ({f['top_k_overlap']} of {f['top_k']} in common)"
+           if f else None)
+    row = Row([text_cell(b["strategy"]), Cell(value=float(b["iterations_spent"]), digits=0),
+               Cell(value=float(b["iterations_full"]), digits=0), Cell(value=100 * b["fraction"], digits=1),
+               Cell(value=tau), text_cell(top)])
+    notes = ["Compute: fine-tune iterations × batch size summed over the training datasets."]
+    if f is None:
+        notes.append("Kendall's tau and the top-k agreement need every dataset's full fine-tune in the store "
+                     "(`orchestrate rank --budget full` continues the stopped ones).")
+    return Table(key="budget", caption="Ranking on a budget: compute spent by `rank --budget halving` against the "
+                 "full ranking, and its agreement with the full ranking",
+                 columns=["Strategy", "Iterations × batch", "Full budget", "% of full", "Kendall's τ",
+                          f"Top-{TOP_K} identical"], align="lrrrrl", rows=[row], notes=notes)
