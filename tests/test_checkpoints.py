@@ -225,3 +225,14 @@ def test_import_checkpoint_bad_input_writes_nothing(tmp_path, capsys, case):
     assert message in capsys.readouterr().err
     assert (dst.read_bytes() == b"keep me") if case == "exists" else not dst.exists()
     assert not list(tmp_path.glob(".ours.pt.*"))
+
+
+def test_an_import_path_model_comes_from_the_configuration_only(tmp_path):
+    model = create_model("train_toys:tiny_stereo", max_disp=8)
+    path = save_checkpoint(tmp_path / "toy.pt", model)
+    assert torch.load(path, weights_only=True)["model_name"] == "train_toys:tiny_stereo"
+    with pytest.raises(ModelError, match="never decides what code runs"):
+        load_model(path)                                      # the file alone: refused
+    loaded = load_model(path, model_name="target", model_args={"target": "train_toys:tiny_stereo", "max_disp": 8})
+    for k, v in model.state_dict().items():                   # the configuration's own entry: built and loaded
+        assert torch.equal(loaded.state_dict()[k], v)

@@ -154,11 +154,9 @@ def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict[str,
 
 
 def check_recorded_model(path, recorded: str | None, model_name: str) -> None:
-    """Refuse a checkpoint whose recorded model is not the configured one (the names are compared, nothing is
-    imported)."""
-    from stereo.models import canonical_name
-
-    if recorded is not None and recorded != canonical_name(model_name)[0]:
+    """Refuse a checkpoint whose recorded model is not `model_name` (canonical: a registered name or an import
+    path). Only the names are compared; nothing is imported."""
+    if recorded is not None and recorded != model_name:
         raise ModelError(f"checkpoint {path} holds model {recorded!r}, not {model_name!r} (the model asked for)")
 
 
@@ -166,8 +164,10 @@ def load_into(model: nn.Module, path, model_name: str, map_location: str | torch
               role: str = "checkpoint") -> str:
     """Load the weights of `path` (any layout) strictly into `model`, built by the caller as `model_name`;
     returns the layout found. `role` names the file in messages (e.g. "init checkpoint")."""
+    from stereo.models import canonical_name
+
     layout, state, recorded = detect_layout(read_file(path, map_location), path)
-    check_recorded_model(path, recorded, model_name)
+    check_recorded_model(path, recorded, getattr(model, "model_name", None) or canonical_name(model_name)[0])
     load_weights(model, state, source=f"{role} {path} ({layout} layout)")
     return layout
 
@@ -181,7 +181,7 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
     `model_args` default to the ones recorded in our own checkpoints ({} for foreign files). The layout found is
     left in `model.checkpoint_layout`.
     """
-    from stereo.models import create_model, is_import_path
+    from stereo.models import canonical_name, create_model, is_import_path
 
     obj = read_file(path, map_location)
     layout, state, recorded = detect_layout(obj, path)
@@ -193,9 +193,10 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
             raise ModelError(f"checkpoint {path} names the import-path model {recorded!r}; a checkpoint never "
                              f"decides what code runs: name the model (--model M, or the configuration's model)")
         model_name = recorded
-    check_recorded_model(path, recorded, model_name)
     if model_args is None:
         model_args = dict(obj["model_args"]) if layout == "stereo" and isinstance(obj["model_args"], dict) else {}
+    model_name, model_args = canonical_name(model_name, model_args)   # the `target` spelling → its import path
+    check_recorded_model(path, recorded, model_name)
     model = create_model(model_name, **model_args)
     load_weights(model, state, source=f"checkpoint {path} ({layout} layout)")
     model.checkpoint_layout = layout
