@@ -4,8 +4,8 @@
 
 Per worker (one thread: OpenCV is limited to one thread, as inside a DataLoader worker) it times
   raw:    cv2.imread of the sample's three files (left, right, 16-bit disparity) and nothing else;
-  loader: the dataset's `ds[(i, seed)]` with `build_train_transform()` (decode + checks + pad/crop 352x640 +
-          colour jitter + right-image erasing), the item a training DataLoader worker produces.
+  loader: the dataset's `ds[(i, seed)]` with `build_train_transform()` (decode + checks + colour jitter +
+          right-image erasing on the full image + pad/crop 352x640), the item a training DataLoader worker produces.
 Both run back to back in each of R rounds of M items (alternating which goes first), so each round gives a
 ratio measured under the same machine load; the headline is the median of these paired ratios (target
 >= 0.8). It also prints the best round's samples/s of each and where the loader's time goes (decode alone,

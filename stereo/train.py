@@ -55,7 +55,8 @@ CLIP_MODES = ("value", "norm", "none")
 
 @dataclass
 class TrainConfig:
-    """One training run as plain data. Defaults: the paper's fine-tuning recipe (protocol.md)."""
+    """One training run as plain data. Defaults: the paper's fine-tuning recipe (protocol.md), except clipping:
+    by value 0.1 (SceneFlow, mixes); single-dataset fine-tunes clip by norm (`clip_mode="norm"`, docs/RECIPE.md)."""
 
     model: str = "corr2d-s"
     model_args: dict[str, Any] = field(default_factory=dict)
