@@ -80,7 +80,8 @@ def test_training_output_and_upstreams_loss():
 def test_bad_arguments_and_backbone_weights(tmp_path):
     with pytest.raises(ModelError, match="max_disp must be 192"):
         create_model("lightstereo-s", max_disp=96)
-    timm = __import__("timm")
+    from stereo.models.timm_import import import_timm
+    timm = import_timm()
     trunk = timm.create_model("mobilenetv2_100", pretrained=False)
     torch.manual_seed(3)
     for p in trunk.parameters():
@@ -90,6 +91,10 @@ def test_bad_arguments_and_backbone_weights(tmp_path):
     model = create_model("lightstereo-s", pretrained_backbone=str(good))
     assert torch.equal(model.backbone.conv_stem.weight, trunk.conv_stem.weight)
     assert torch.equal(model.backbone.block4[0].conv_pwl.weight, trunk.blocks[5][0].conv_pwl.weight)
+    from stereo.models import load_model, save_checkpoint
+    saved = save_checkpoint(tmp_path / "s.pt", model)
+    good.unlink()                          # a checkpoint's weights replace the backbone's: the file is not needed
+    assert torch.equal(load_model(saved).backbone.conv_stem.weight, trunk.conv_stem.weight)
     effnet = timm.create_model("efficientnetv2_rw_s", pretrained=False, features_only=True)
     bad = tmp_path / "effnet.pth"
     torch.save(effnet.state_dict(), bad)

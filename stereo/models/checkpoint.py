@@ -29,6 +29,9 @@ from stereo.errors import ModelError
 REQUIRED = ("model_name", "model_args", "model_state")
 LAYOUTS = ("stereo", "openstereo", "state_dict")
 DDP_PREFIX = "module."
+# model arguments that only choose initial weights (e.g. a local ImageNet backbone file): a model rebuilt to
+# receive a checkpoint's weights is built without them, so the file need not exist where the checkpoint is used
+INIT_ONLY_ARGS = ("pretrained_backbone",)
 SHOWN_KEYS = 5
 
 
@@ -178,8 +181,8 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
 
     `model_name` is the configuration's (or `--model`'s) model. Without it only our own checkpoints of a built-in
     (registered) model are loaded by their recorded name; a recorded import path is refused, never imported.
-    `model_args` default to the ones recorded in our own checkpoints ({} for foreign files). The layout found is
-    left in `model.checkpoint_layout`.
+    `model_args` default to the ones recorded in our own checkpoints ({} for foreign files), less
+    `INIT_ONLY_ARGS`. The layout found is left in `model.checkpoint_layout`.
     """
     from stereo.models import canonical_name, create_model, is_import_path
 
@@ -195,6 +198,7 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
         model_name = recorded
     if model_args is None:
         model_args = dict(obj["model_args"]) if layout == "stereo" and isinstance(obj["model_args"], dict) else {}
+    model_args = {k: v for k, v in model_args.items() if k not in INIT_ONLY_ARGS}
     model_name, model_args = canonical_name(model_name, model_args)   # the `target` spelling → its import path
     check_recorded_model(path, recorded, model_name)
     model = create_model(model_name, **model_args)
