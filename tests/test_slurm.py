@@ -436,3 +436,49 @@ def test_ddp_training_gets_one_task_per_gpu_with_ranks(tmp_path, slurm_cluster):
     for line in ("#SBATCH --partition=debug", "#SBATCH --gpus-per-node=2", "#SBATCH --ntasks-per-node=2",
                  "#SBATCH --comment=stereo-ddp-test", "export STEREO_SETUP_RAN=yes"):
         assert line in script
+
+
+def test_rank_on_a_budget_through_slurm_equals_local_and_continues_later(tmp_path, slurm_cluster):
+    """`rank --budget halving` with every segment, evaluation and continuation a real Slurm job: the same rungs,
+    stopped dataset and ranking as the local executor's; `rank --budget full` then continues the stopped run
+    from its pause (only its remaining iterations) to the local run's final weights."""
+    import torch
+    extra = {"model.args": dict(SMALL_MODEL), "executor.slurm": {"cpus_per_task": 1, "poll_s": 0.5, "time": 30},
+             "evaluation": {"at": [0.5, 1.0]}}
+    cfg = tiny_experiment(tmp_path, train=("alpha", "beta"), benchmarks=(("bench1", "eth3d"),), iters=4,
+                          extra=extra, lease=30.0)
+    import yaml
+    data = yaml.safe_load(cfg.read_text())
+    data["benchmarks"][0]["metric"] = "epe"   # the end-point error moves with every iteration
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    halving = ("rank", "--budget", "halving", "--keep", "1", "--eta", "100", "--quiet", "--json")
+    local = run_cli("--config", str(cfg), "--results", str(tmp_path / "local"), *halving, cwd=tmp_path)
+    assert local.returncode == 0, local.stderr
+    remote = run_cli("--config", str(cfg), "--results", str(tmp_path / "slurm"), "--executor", "slurm", *halving,
+                     cwd=tmp_path)
+    assert remote.returncode == 0, remote.stderr
+    mine, theirs = json.loads(remote.stdout), json.loads(local.stdout)
+    assert mine["rungs"] == theirs["rungs"] and len(mine["rungs"][0]["stopped"]) == 1
+    assert [(e["dataset"], e["fraction_reached"]) for e in mine["entries"]] == \
+        [(e["dataset"], e["fraction_reached"]) for e in theirs["entries"]]
+    assert [e["mean"] for e in mine["entries"]] == pytest.approx([e["mean"] for e in theirs["entries"]], rel=1e-6)
+    assert mine["budget"] == theirs["budget"] == {"strategy": "halving", "iterations_spent": 6,
+                                                  "iterations_full": 8, "fraction": 0.75}
+    store = store_of(tmp_path / "slurm")
+    nodes = [n for n in store.nodes() if n.state == "done"]
+    assert {n.kind for n in nodes} == {"pretrain", "segment", "finetune", "evaluate"}
+    assert all(n.job_id and slurm.read_job_id(Path(n.run_dir)) == n.job_id for n in nodes)   # each a Slurm job
+
+    full = run_cli("--config", str(cfg), "--results", str(tmp_path / "slurm"), "--executor", "slurm", "rank",
+                   "--quiet", "--json", cwd=tmp_path)
+    assert full.returncode == 0, full.stderr
+    stopped = mine["rungs"][0]["stopped"][0]
+    node = next(n for n in store_of(tmp_path / "slurm").nodes() if n.kind == "finetune" and n.name.endswith(
+        ":" + stopped[:3].upper()))
+    log = [json.loads(line) for line in (Path(node.run_dir) / "log.jsonl").read_text().splitlines()]
+    assert [r["iter"] for r in log] == [3, 4]                       # only the remaining iterations
+    assert run_cli("--config", str(cfg), "--results", str(tmp_path / "local"), "rank", "--quiet",
+                   cwd=tmp_path).returncode == 0
+    a = torch.load(Path(node.run_dir) / "final.pt", weights_only=True)["model_state"]
+    b = torch.load(tmp_path / "local" / "runs" / node.key / "final.pt", weights_only=True)["model_state"]
+    assert all(torch.allclose(a[k].float(), b[k].float(), rtol=1e-5, atol=1e-6) for k in a)

@@ -27,7 +27,7 @@ def node_rows(store, experiment_id: int) -> list[dict]:
     nodes = store.nodes(experiment_id=experiment_id)
     for n in nodes:
         progress = None
-        if n.kind in ("pretrain", "finetune", "mix") and n.run_dir and n.state != "done":
+        if n.kind in ("pretrain", "finetune", "mix", "segment") and n.run_dir and n.state != "done":
             rec = last_log_record(Path(n.run_dir))
             iters = (n.spec.get("schedule") or {}).get("iters")
             if rec:

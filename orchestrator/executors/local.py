@@ -294,7 +294,7 @@ class LocalExecutor(Executor):
         try:
             task.write()
             env = self._environment(task, gpus)
-            ddp = len(gpus) > 1 and task.kind in ("pretrain", "finetune", "mix")
+            ddp = len(gpus) > 1 and task.kind in ("pretrain", "finetune", "mix", "segment")
             server = None if ddp else self._server()
             pid = None
             if server is not None:

@@ -47,7 +47,7 @@ SLURM_OPTIONS = {
     "poll_s": "seconds between two queries of squeue/sacct (default 2; one query covers every job)",
 }
 
-TRAINING_KINDS = ("pretrain", "finetune", "mix")
+TRAINING_KINDS = ("pretrain", "finetune", "mix", "segment")  # a segment: a training paused at an iteration
 JOB_ID_FILE = "slurm_job_id"          # newest Slurm job id of the node (re-attach, status, cancel)
 CANCEL_FILE = "cancel_requested"      # left by `orchestrate cancel`: do not resubmit, stop the orchestrator
 TASK_ENV_FILE = "slurm_task_{rank}.json"  # what each Slurm task of a job saw (ranks, GPUs, host)
