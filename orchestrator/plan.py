@@ -238,6 +238,7 @@ class Planner:
                 where = (f"models[{cfg.models.index(self.model)}].pretrain.checkpoint"
                          if self.model.pretrain_checkpoint else "pretrain.checkpoint")
                 raise ConfigError(f"{where} {ckpt} does not exist", source=str(cfg.path), key=where)
+            self._check_pretrain_checkpoint(ckpt)
             inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": file_digest(ckpt)}
             return PlanNode(key=content_key(inputs), kind="pretrain", name=self._tag(f"pretrain:{label}"),
                             spec={"kind": "pretrain", "model": self.model.to_spec(),
@@ -245,6 +246,24 @@ class Planner:
                             deps=[], role="baseline", label=self._tag(label, " "), datasets=[], cost=1.0, gpus=0)
         ds = cfg.pretrain.dataset
         return self._training("pretrain", f"pretrain:{label}", [ds], None, role="baseline", label=label)
+
+    def _check_pretrain_checkpoint(self, ckpt: Path) -> None:
+        """A given pretrain checkpoint must hold the configured model (checked by name, before anything runs;
+        the file is read as data only). Foreign layouts record no name: their keys are checked when loaded."""
+        if self.model.external:
+            return
+        from stereo.models import canonical_name
+        from stereo.models.checkpoint import recorded_model
+        where = (f"models[{self.config.models.index(self.model)}].pretrain.checkpoint"
+                 if self.model.pretrain_checkpoint else "pretrain.checkpoint")
+        configured = self.model.target or self.model.name
+        try:
+            recorded = recorded_model(ckpt)
+        except StereoError as exc:
+            raise ConfigError(f"{where}: {exc}", source=str(self.config.path), key=where) from None
+        if recorded is not None and recorded != canonical_name(configured)[0]:
+            raise ConfigError(f"{where} {ckpt} holds model {recorded!r}, not the configured {configured!r}",
+                              source=str(self.config.path), key=where)
 
     def finetune(self, ds: DatasetConfig, init: PlanNode) -> PlanNode:
         return self._training("finetune", f"finetune:{ds.label}", [ds], init, role="single", label=ds.name)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 import pytest
 import torch
 
@@ -14,6 +13,7 @@ from orchestrator.jobs import run_node
 from stereo.errors import ModelError
 from stereo.models import create_model, load_into, load_model, save_checkpoint
 from stereo.models.checkpoint import detect_layout, read_file
+from orchestrator_data import tiny_experiment, write_list_dataset
 from train_toys import one_torch_thread  # noqa: F401 (autouse fixture)
 
 TINY = dict(max_disp=32, stem=8, feat=16, width=8)
@@ -134,7 +134,7 @@ def test_a_checkpoint_naming_an_import_path_is_never_imported(tmp_path, monkeypa
 def test_train_init_takes_an_openstereo_file(tmp_path, capsys):
     start = tiny(5)
     init = openstereo_file(tmp_path / "sf.pth", start.state_dict(), ddp=True)
-    data = write_list_dataset(tmp_path / "data")
+    data = write_list_dataset(tmp_path / "data", n=2)
 
     def train(init_file, out):
         return main(["train", "--model", "corr2d-s", "--model-args", '{"max_disp": 32, "stem": 8, "feat": 16, '
@@ -152,23 +152,6 @@ def test_train_init_takes_an_openstereo_file(tmp_path, capsys):
     capsys.readouterr()
     assert train(other, tmp_path / "run2") == 2
     assert "gwc.pt holds model 'gwcnet', not 'corr2d-s'" in capsys.readouterr().err
-
-
-def write_list_dataset(root):
-    """Two random pairs with constant disparity in the `list` format (left right disp per line)."""
-    import cv2
-    from stereo.io import write_pfm
-    root.mkdir(parents=True)
-    rng = np.random.default_rng(0)
-    lines = []
-    for i in range(2):
-        right = rng.integers(0, 256, (40, 76, 3), dtype=np.uint8)
-        cv2.imwrite(str(root / f"l{i}.png"), right[:, :72])
-        cv2.imwrite(str(root / f"r{i}.png"), right[:, 4:])
-        write_pfm(root / f"d{i}.pfm", np.full((40, 72), 4.0, np.float32))
-        lines.append(f"l{i}.png r{i}.png d{i}.pfm")
-    (root / "list.txt").write_text("\n".join(lines) + "\n")
-    return root / "list.txt"
 
 
 # --- orchestrate models list | import-checkpoint ---
@@ -236,3 +219,17 @@ def test_an_import_path_model_comes_from_the_configuration_only(tmp_path):
     loaded = load_model(path, model_name="target", model_args={"target": "train_toys:tiny_stereo", "max_disp": 8})
     for k, v in model.state_dict().items():                   # the configuration's own entry: built and loaded
         assert torch.equal(loaded.state_dict()[k], v)
+
+
+def test_a_pretrain_checkpoint_of_another_model_is_refused_before_anything_runs(tmp_path, capsys):
+    other = save_checkpoint(tmp_path / "sf.pt", create_model("corr2d-l", **TINY))
+    config = tiny_experiment(tmp_path, extra={"pretrain": {"label": "SF", "checkpoint": str(other)}})
+    assert main(["--config", str(config), "rank"]) == 2
+    err = capsys.readouterr().err
+    assert "pretrain.checkpoint" in err and "sf.pt holds model 'corr2d-l', not the configured 'corr2d-s'" in err
+    assert not (tmp_path / "results" / "runs").exists()
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not weights")
+    config = tiny_experiment(tmp_path, name="junk", extra={"pretrain": {"label": "SF", "checkpoint": str(junk)}})
+    assert main(["--config", str(config), "rank"]) == 2
+    assert "pretrain.checkpoint: checkpoint" in capsys.readouterr().err

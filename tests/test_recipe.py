@@ -186,7 +186,8 @@ def test_several_models_need_their_own_pretrain_checkpoints(tmp_path):
     with pytest.raises(ConfigError, match=r"models\[0\].*give each its own models\[0\]\.pretrain\.checkpoint"):
         load_config(_rewrite(path, shared))
     other = tmp_path / "tiny-sf.pt"
-    other.write_bytes(b"another checkpoint")
+    from stereo.models import create_model, save_checkpoint
+    save_checkpoint(other, create_model(TINY["target"], **TINY["args"]))   # read at plan time: real weights
 
     def own(d):
         d["models"] = [dict(d.pop("model"), label="A"), dict(TINY, pretrain={"checkpoint": str(other)})]

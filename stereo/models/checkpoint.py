@@ -163,6 +163,12 @@ def check_recorded_model(path, recorded: str | None, model_name: str) -> None:
         raise ModelError(f"checkpoint {path} holds model {recorded!r}, not {model_name!r} (the model asked for)")
 
 
+def recorded_model(path) -> str | None:
+    """The model name our own checkpoint records (None for OpenStereo files and plain state dicts, which record
+    none); ModelError for an unreadable file. Reads data only."""
+    return detect_layout(read_file(path), path)[2]
+
+
 def load_into(model: nn.Module, path, model_name: str, map_location: str | torch.device = "cpu",
               role: str = "checkpoint") -> str:
     """Load the weights of `path` (any layout) strictly into `model`, built by the caller as `model_name`;
