@@ -7,6 +7,13 @@ to the next job end. Makespan is compared with max(critical path, total work / N
 is the wall time the scheduler itself spends per node (claims, heartbeats, records, planning the next step).
 
     python benchmarks/scheduler.py [--slots 1 8 64] [--seed 0]
+
+`--load` measures instead what one orchestrator costs the store server: SQL statements and bytes fetched per
+minute (counted on the Store's engine by SQLAlchemy event listeners and a counting SQLite cursor), on a store of
+10,000 nodes with ~1 KB specs, in real time: *idle* (the root node runs under another orchestrator's lease, so
+nothing can start) and *busy* (8 slots of simulated jobs of 0.2-0.6 s each, always something finishing).
+
+    python benchmarks/scheduler.py --load [--nodes 10000] [--seconds 20]
 """
 from __future__ import annotations
 
@@ -163,11 +170,156 @@ def rigid_bound(plan: Plan, durations: dict[str, float], slots: int) -> float:
     return barrier + phase + tail
 
 
+class RealClock:
+    """The wall clock in VirtualClock's shape (SimJob reads `now`)."""
+
+    @property
+    def now(self) -> float:
+        return time.monotonic()
+
+
+class RealTimeExecutor(Executor):
+    """Jobs that take 0.2-0.6 s of wall time each (deterministic per key), on `slots` slots."""
+    name = "simulated"
+
+    def __init__(self, slots: int):
+        self.free = slots
+
+    def free_for(self, task: Task) -> bool:
+        return self.free > 0
+
+    def submit(self, task: Task) -> Job:
+        self.free -= 1
+        return SimJob(task, time.monotonic() + 0.2 + (hash(task.key) % 400) / 1000.0, RealClock(), self)
+
+    def attach(self, job_id: str, task: Task):
+        return None
+
+
+def load_graph(nodes: int) -> Plan:
+    """`nodes` nodes: one root, trainings on it, four evaluations per training; specs of about 1 KB."""
+    plan = Plan()
+    payload = {"files": "x" * 700, "schedule": {"iters": 1000, "batch_size": 8, "lr": 5e-4}}
+
+    def add(key, kind, deps, **spec):
+        plan.add(PlanNode(key=key, kind=kind, name=key, spec={"kind": kind, **payload, **spec}, deps=deps,
+                          role=kind, label=key, gpus=1))
+
+    add("root", "pretrain", [])
+    i = 0
+    while len(plan) < nodes:
+        add(f"train{i:05d}", "finetune", ["root"])
+        for b in BENCHMARKS:
+            if len(plan) < nodes:
+                add(f"eval{i:05d}{b}", "evaluate", [f"train{i:05d}"], benchmark=b, model_node=f"train{i:05d}",
+                    metric="d1", dataset={"name": b})
+        i += 1
+    return plan
+
+
+class _Counter:
+    """Statements and fetched bytes on one engine (a counting cursor for SQLite's driver)."""
+
+    def __init__(self, store: Store):
+        import sqlite3
+        from sqlalchemy import event
+        self.queries = 0
+        self.bytes = 0
+        counter = self
+
+        class CountingCursor(sqlite3.Cursor):
+            def _count(self, rows):
+                for row in rows:
+                    counter.bytes += sum(len(v) if isinstance(v, (str, bytes)) else 8 for v in row)
+                return rows
+
+            def fetchone(self):
+                row = super().fetchone()
+                return row if row is None else self._count([row])[0]
+
+            def fetchmany(self, size=None):
+                return self._count(super().fetchmany(size if size is not None else self.arraysize))
+
+            def fetchall(self):
+                return self._count(super().fetchall())
+
+        class CountingConnection(sqlite3.Connection):
+            def cursor(self, factory=CountingCursor):
+                return super().cursor(factory)
+
+        @event.listens_for(store.engine, "do_connect")
+        def _connect(dialect, record, cargs, cparams):
+            return sqlite3.connect(*cargs, factory=CountingConnection, **cparams)
+
+        @event.listens_for(store.engine, "before_cursor_execute")
+        def _count(conn, cursor, statement, parameters, context, executemany):
+            counter.queries += 1
+
+        store.engine.dispose()  # new connections go through the counting factory
+
+    def reset(self) -> None:
+        self.queries = self.bytes = 0
+
+
+def measure_load(nodes: int, seconds: float, warmup: float = 5.0) -> dict:
+    """Per-minute figures over `seconds` of steady state, after `warmup` seconds (the first full look, the
+    first claims) that are not counted."""
+    import signal
+    import threading
+    plan = load_graph(nodes)
+    out = {}
+    for mode in ("idle", "busy"):
+        with tempfile.TemporaryDirectory() as tmp:
+            url = f"sqlite:///{tmp}/load.db"
+            other = Store(url)
+            other.add_nodes([n.as_row() for n in plan])
+            if mode == "idle":  # another orchestrator runs the root for longer than we watch
+                assert other.claim("root", "other-orchestrator", 3600)
+            store = Store(url)
+            counter = _Counter(store)
+            executor = RealTimeExecutor(8)
+            sched = Scheduler(store, executor, Path(tmp) / "runs", lease_seconds=60, display=False)
+            counter.reset()
+            mark = [time.monotonic()]
+
+            def steady():
+                counter.reset()
+                mark[0] = time.monotonic()
+            threading.Timer(warmup, steady).start()
+
+            def stop(signum, frame):
+                raise KeyboardInterrupt
+            previous = signal.signal(signal.SIGALRM, stop)
+            signal.setitimer(signal.ITIMER_REAL, warmup + seconds, 0.5)  # again every 0.5 s until it stops
+            try:
+                sched.run(plan)
+            except KeyboardInterrupt:
+                pass
+            finally:
+                signal.setitimer(signal.ITIMER_REAL, 0)
+                signal.signal(signal.SIGALRM, previous)
+            wall = time.monotonic() - mark[0]
+            done = other.counts().get("done", 0)
+            out[mode] = {"queries_per_min": counter.queries * 60 / wall, "bytes_per_min": counter.bytes * 60 / wall,
+                         "nodes_done": done, "seconds": wall}
+            store.close()
+            other.close()
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--slots", type=int, nargs="+", default=[1, 8, 64])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--load", action="store_true", help="store queries and bytes per minute, idle and busy")
+    parser.add_argument("--nodes", type=int, default=10000, help="--load: nodes in the store")
+    parser.add_argument("--seconds", type=float, default=20.0, help="--load: how long each mode is watched")
     args = parser.parse_args()
+    if args.load:
+        for mode, r in measure_load(args.nodes, args.seconds).items():
+            print(f"{mode:>5}: {r['queries_per_min']:10.0f} queries/min {r['bytes_per_min'] / 1e6:10.2f} MB/min "
+                  f"({r['nodes_done']} nodes done in {r['seconds']:.0f} s)")
+        return
     print(f"{'slots':>5} {'nodes':>5} {'makespan h':>10} {'bound h':>8} {'ratio':>6} {'rigid bound h':>13} "
           f"{'ratio':>6} {'overhead/node':>14}")
     for n in args.slots:

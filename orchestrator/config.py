@@ -157,7 +157,9 @@ class PretrainConfig:
 @dataclass(frozen=True)
 class ExecutorConfig:
     """Where nodes run. `gpus` per run (0: CPU); `slots`: concurrent CPU runs; `threads`: torch threads per run;
-    `lease_seconds`: how long a claim lives without a heartbeat; `slurm`: options for the Slurm executor."""
+    `lease_seconds`: how long a claim lives without a heartbeat (below it: `heartbeat_seconds`);
+    `max_attempts`: how often a node whose job vanished (killed, fork server dead, lost by Slurm) is started in
+    all, each time from its last checkpoint; `slurm`: options for the Slurm executor."""
 
     kind: str = "local"
     gpus: int = 1
@@ -165,6 +167,7 @@ class ExecutorConfig:
     threads: int | None = None
     lease_seconds: float = 60.0
     heartbeat_seconds: float | None = None
+    max_attempts: int = 3
     slurm: Mapping[str, Any] = field(default_factory=dict)
 
     @property
@@ -199,6 +202,7 @@ class ExperimentConfig:
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     store_url: str | None = None
+    store_retry_seconds: float = 60.0
     results_dir: Path = Path("results")
     description: str = ""
     path: Path | None = None
@@ -251,7 +255,14 @@ class ExperimentConfig:
 
     @property
     def store(self) -> str:
+        """The store URL to connect to (with its password: never print it, use `store_display`)."""
         return self.store_url or f"sqlite:///{(self.results_dir / 'experiments.db').resolve()}"
+
+    @property
+    def store_display(self) -> str:
+        """The store URL as messages and outputs show it (password masked)."""
+        from orchestrator.secrets import mask_url
+        return mask_url(self.store)
 
     @property
     def runs_dir(self) -> Path:
@@ -520,18 +531,24 @@ def _models(r: _Reader, top: dict, pretrain_checkpoint: bool) -> tuple[ModelConf
 
 
 def _executor(r: _Reader, value, path) -> ExecutorConfig:
-    v = r.mapping(value, path, ("kind", "gpus", "slots", "threads", "lease_seconds", "heartbeat_seconds", "slurm"))
+    v = r.mapping(value, path, ("kind", "gpus", "slots", "threads", "lease_seconds", "heartbeat_seconds",
+                                "max_attempts", "slurm"))
     kind = r.string(v.get("kind", "local"), path + ("kind",))
     if kind not in ("local", "slurm"):
         r.fail(path + ("kind",), f"unknown executor {kind!r}; known: local, slurm")
+    lease = r.number(v.get("lease_seconds", 60.0), path + ("lease_seconds",), positive=True)
+    heartbeat = None if v.get("heartbeat_seconds") is None else \
+        r.number(v["heartbeat_seconds"], path + ("heartbeat_seconds",), positive=True)
+    if heartbeat is not None and heartbeat >= lease:
+        r.fail(path + ("heartbeat_seconds",), f"must be below executor.lease_seconds ({lease:g}), got {heartbeat:g}: "
+                                              f"a lease would expire before its renewal")
     return ExecutorConfig(
         kind=kind,
         gpus=r.integer(v.get("gpus", 1), path + ("gpus",), minimum=0),
         slots=None if v.get("slots") is None else r.integer(v["slots"], path + ("slots",), minimum=1),
         threads=None if v.get("threads") is None else r.integer(v["threads"], path + ("threads",), minimum=1),
-        lease_seconds=r.number(v.get("lease_seconds", 60.0), path + ("lease_seconds",), positive=True),
-        heartbeat_seconds=None if v.get("heartbeat_seconds") is None else
-        r.number(v["heartbeat_seconds"], path + ("heartbeat_seconds",), positive=True),
+        lease_seconds=lease, heartbeat_seconds=heartbeat,
+        max_attempts=r.integer(v.get("max_attempts", 3), path + ("max_attempts",), minimum=1),
         slurm=dict(r.typed(v.get("slurm") or {}, path + ("slurm",), dict, "a mapping")))
 
 
@@ -550,6 +567,34 @@ def _unique_names(r: _Reader, pretrain: PretrainConfig, train, benchmarks) -> No
                                           f"(line {r.line(first)}); names are unique across pretrain, train "
                                           f"and benchmarks")
             seen[ident] = where
+
+
+STORE_URL_ENV = "STEREO_STORE_URL"
+
+
+def _store(r: _Reader, store) -> tuple[str | None, float]:
+    """`store: URL` or `store: {url | url_file, retry_seconds}` → (URL or None, retry seconds). A password
+    is best kept out of the configuration: in the file `url_file` names, or in $STEREO_STORE_URL."""
+    from orchestrator.secrets import register_url
+    if store is None or isinstance(store, str):
+        url = None if store is None else r.string(store, ("store",))
+        register_url(url)
+        return url, 60.0
+    v = r.mapping(store, ("store",), ("url", "url_file", "retry_seconds"))
+    if v.get("url") is not None and v.get("url_file") is not None:
+        r.fail(("store",), "give store.url or store.url_file, not both")
+    url = None if v.get("url") is None else r.string(v["url"], ("store", "url"))
+    if v.get("url_file") is not None:
+        where = r.path(v["url_file"], ("store", "url_file"))
+        try:
+            url = where.read_text().strip()
+        except OSError as exc:
+            r.fail(("store", "url_file"), f"cannot read {where}: {exc.strerror or exc}")
+        if not url:
+            r.fail(("store", "url_file"), f"{where} is empty (it should hold the store URL)")
+    register_url(url)
+    retry = r.number(v.get("retry_seconds", 60.0), ("store", "retry_seconds"), positive=True)
+    return url, retry
 
 
 _TOP_KEYS = ("experiment", "description", "model", "models", "pretrain", "train", "benchmarks", "schedule", "protocol", "seed",
@@ -595,13 +640,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
         save = list(bench_ids)
     if not (isinstance(save, list) and all(s in bench_ids for s in save)):
         r.fail(("evaluation", "save_predictions"), f"expected true or a list of configured benchmarks {bench_ids}")
-    store = top.get("store")
-    store_url = None
-    if isinstance(store, dict):
-        url = r.mapping(store, ("store",), ("url",)).get("url")
-        store_url = None if url is None else r.string(url, ("store", "url"))
-    elif store is not None:
-        store_url = r.string(store, ("store",))
+    store_url, store_retry = _store(r, top.get("store"))
     revision = top.get("revision", 0)
     r.typed(revision, ("revision",), (int, str), "an integer or a string")
     protocol = r.string(top.get("protocol", "stereo-anything"), ("protocol",))
@@ -613,6 +652,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
         protocol=protocol, seed=r.integer(top.get("seed", 0), ("seed",), minimum=0), revision=revision,
         executor=_executor(r, top.get("executor"), ("executor",)),
         evaluation=EvaluationConfig(tuple(save), tuple(sorted({float(f) for f in at}))), store_url=store_url,
+        store_retry_seconds=store_retry,
         results_dir=r.path(results, ("results",)) if results else Path("results"),
         path=path, raw=data)
 
@@ -695,7 +735,10 @@ def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_
     changes = {}
     if results_dir is not None:
         changes["results_dir"] = Path(results_dir)
-    if store_url is not None:
+    store_url = store_url if store_url is not None else (os.environ.get(STORE_URL_ENV) or None)
+    if store_url is not None:  # --store, then $STEREO_STORE_URL, then the configuration's store block
+        from orchestrator.secrets import register_url
+        register_url(store_url)
         changes["store_url"] = store_url
     return dataclasses.replace(config, **changes) if changes else config
 

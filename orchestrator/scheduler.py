@@ -1,11 +1,18 @@
 """The scheduler: claims ready nodes in the store, hands them to an executor, records what they produce.
 
-Why leases: several orchestrators may share one store (a second terminal, a second host). A node is taken by a
-conditional UPDATE that only one of them can win; the winner renews its lease with heartbeats, and a node
-whose orchestrator died is taken over once its lease expires (at once when the dead owner was on this host).
+Why leases: several orchestrators may share one store (a second terminal, a second host, another container).
+A node is taken by a conditional UPDATE that only one of them can win; the winner renews its lease with
+heartbeats, and a node whose orchestrator died is taken over once its lease expires. Owners are random tokens:
+liveness is the lease alone, never a process id (which another PID namespace may reuse).
 Ready nodes are dispatched longest-remaining-path first (critical-path list scheduling), so evaluations start
 as soon as their checkpoint exists while other trainings go on. A failed node is stored with its error and only
-its dependents wait; Ctrl-C stops the children, marks their nodes interrupted and leaves the store consistent.
+its dependents wait; a job that vanished (killed, its fork server dead, a lost Slurm job) is retried from its
+last checkpoint up to `max_attempts` times. Ctrl-C stops the children, marks their nodes interrupted and leaves
+the store consistent.
+
+Why a change log: the loop keeps the plan's states in memory and asks the store only for the changes numbered
+after the last it saw (`Store.changes_since`), at most every `store_poll_seconds`; its own claims and records
+update the memory directly. A waiting orchestrator thus costs a shared server one small query per poll.
 """
 from __future__ import annotations
 
@@ -24,7 +31,8 @@ from typing import Callable, Iterable
 
 from orchestrator.executors.base import Executor, Job, JobState, Task, read_result
 from orchestrator.plan import Plan, PlanNode, code_version, critical_path
-from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store
+from orchestrator.secrets import mask_url
+from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store, StoreUnavailable
 from stereo.errors import StereoError
 
 
@@ -43,30 +51,56 @@ class RunReport:
 
 
 def new_owner() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+    """A lease owner: a random token (unique across hosts, containers and PID namespaces)."""
+    return uuid.uuid4().hex
 
 
-def _owner_dead(owner: str | None) -> bool:
-    """True when `owner` (host:pid:nonce) was an orchestrator on this host that no longer runs."""
-    if not owner:
-        return False
-    try:
-        host, pid, _ = owner.split(":")
-        pid_n = int(pid)
-    except ValueError:
-        return False
-    if host != socket.gethostname() or pid_n == os.getpid():
-        return False
-    try:
-        os.kill(pid_n, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False
-    try:
-        return Path(f"/proc/{pid_n}/stat").read_text().split(")")[-1].split()[0] == "Z"
-    except OSError:
-        return False
+GAP_SECONDS = 60.0   # how long a missing change number is asked for again (a PostgreSQL transaction still open)
+
+
+class StateView:
+    """The plan's node states as this orchestrator last saw them: {key: [state, lease_owner, lease_expires]},
+    filled once, then kept current from the store's change log (and from our own writes)."""
+
+    def __init__(self, store: Store, keys: list[str]):
+        self.store = store
+        self.seq = store.last_change()           # first the position, then the look: nothing falls between
+        self.rows = {k: list(v) for k, v in store.lease_states(keys).items()}
+        self.applied: dict[str, int] = {}
+        self.gaps: dict[int, float] = {}
+        self.version = 0                         # bumped on every change (the loop re-plans only then)
+
+    def set(self, key: str, state: str, owner: str | None, expires: float | None, seq: int | None = None) -> None:
+        if key not in self.rows:
+            return
+        if seq is not None:
+            if seq <= self.applied.get(key, 0):
+                return
+            self.applied[key] = seq
+        self.rows[key] = [state, owner, expires]
+        self.version += 1
+
+    def refresh(self) -> None:
+        """Apply the changes numbered after the last one seen (and any gaps that have been filled since)."""
+        now = time.monotonic()
+        self.gaps = {g: t for g, t in self.gaps.items() if now - t < GAP_SECONDS}
+        changes = self.store.changes_since(self.seq, sorted(self.gaps))
+        for seq, key, state, owner, expires in changes:
+            self.gaps.pop(seq, None)
+            if seq > self.seq:
+                self.gaps.update({g: now for g in range(self.seq + 1, seq)})
+                self.seq = seq
+            self.set(key, state, owner, expires, seq)
+
+    def recheck(self, keys: list[str]) -> None:
+        """Read the leases of `keys` again (another owner's heartbeats are not in the change log)."""
+        for key, (state, owner, expires) in self.store.lease_states(keys).items():
+            if self.rows.get(key) != [state, owner, expires]:
+                self.rows[key] = [state, owner, expires]
+                self.version += 1
+
+    def state(self, key: str) -> str:
+        return self.rows[key][0]
 
 
 def reset_nodes(store: Store, plan: Plan, patterns: Iterable[str], runs_dir: Path) -> list[str]:
@@ -190,7 +224,8 @@ class Scheduler:
     def __init__(self, store: Store, executor: Executor | Callable[[], Executor], runs_dir: Path, *,
                  owner: str | None = None,
                  lease_seconds: float = 60.0, heartbeat_seconds: float | None = None, retry_failed: bool = False,
-                 poll_seconds: float = 0.1, display: bool = True, clock: Callable[[], float] = time.time):
+                 poll_seconds: float = 0.1, store_poll_seconds: float = 2.0, max_attempts: int = 3,
+                 display: bool = True, clock: Callable[[], float] = time.time):
         self.store = store
         self._executor = executor if isinstance(executor, Executor) else None
         self._make_executor = None if isinstance(executor, Executor) else executor
@@ -199,7 +234,9 @@ class Scheduler:
         self.lease = lease_seconds
         self.heartbeat_every = heartbeat_seconds or max(0.05, lease_seconds / 4)
         self.retry_failed = retry_failed
-        self.poll = poll_seconds
+        self.poll = poll_seconds              # how often our own jobs are looked at (no store access)
+        self.store_poll = store_poll_seconds  # how often the store's change log is read when nothing happens here
+        self.max_attempts = max(1, max_attempts)
         self.show = display
         self.clock = clock
         self.running: dict[str, Job] = {}
@@ -207,6 +244,7 @@ class Scheduler:
         self._held: set[str] = set()       # claimed keys whose leases the heartbeat thread renews
         self._lost: set[str] = set()       # keys whose lease another orchestrator took
         self._lock = threading.Lock()
+        self.view: StateView | None = None
 
     @property
     def executor(self) -> Executor:
@@ -248,6 +286,18 @@ class Scheduler:
             with self._lock:
                 self._lost.update(k for k in keys if k not in kept and k in self._held)
 
+    def _finish(self, key: str, state: str, **kwargs) -> bool:
+        won = self.store.finish(key, self.owner, state, **kwargs)
+        if won and self.view is not None:
+            self.view.set(key, state, self.owner, None)
+        return won
+
+    def _release(self, key: str, state: str, error: str) -> bool:
+        done = self.store.release(key, self.owner, state, error=error)
+        if done and self.view is not None:
+            self.view.set(key, state, self.owner, None)
+        return done
+
     def _record(self, node: PlanNode, job: Job, display: Display) -> None:
         self._drop(node.key)
         state = job.state()
@@ -261,35 +311,51 @@ class Scheduler:
             if evaluation is not None:  # per-image rows live in their own table
                 res = dict(res, outputs=dict(outputs, evaluation={k: v for k, v in outputs["evaluation"].items()
                                                                   if k != "images"}))
-            if self.store.finish(node.key, self.owner, DONE, result=res, evaluation=evaluation, seconds=seconds):
+            if self._finish(node.key, DONE, result=res, evaluation=evaluation, seconds=seconds):
                 extra = ""
                 if evaluation is not None and evaluation["value"] is not None:
                     extra = f": {evaluation['metric']} {evaluation['value']:.2f}"
                 display.event(f"done    {node.name} ({format_seconds(seconds or 0)}){extra}")
-        else:
-            error = str(res.get("error") or "unknown error")
-            if self.store.finish(node.key, self.owner, FAILED, result=res, error=error, seconds=seconds):
-                display.event(f"FAILED  {node.name}: {error.splitlines()[0] if error else ''}")
+            else:
+                display.event(f"late    {node.name}: another orchestrator recorded it first (kept as superseded)")
+            return
+        error = str(res.get("error") or "unknown error")
+        if state in (JobState.FAILED, JobState.LOST) and read_result(job.task.run_dir) is None:
+            # the job vanished without a word (killed, its fork server died, Slurm lost it): not the node's fault
+            row = self.store.node(node.key)
+            attempts = row.attempts if row is not None else self.max_attempts
+            what = f"lost: {error.splitlines()[0]}"
+            if attempts < self.max_attempts:
+                if self._release(node.key, INTERRUPTED, what):
+                    display.event(f"lost    {node.name}: {what[6:]}; retrying from its last checkpoint "
+                                  f"(attempt {attempts + 1}/{self.max_attempts})")
+                return
+            error = f"{what} (gave up after {attempts} attempts; executor.max_attempts)\n{error}"
+        if self._finish(node.key, FAILED, result=res, error=error, seconds=seconds):
+            display.event(f"FAILED  {node.name}: {error.splitlines()[0] if error else ''}")
 
-    def _start(self, node: PlanNode, info, display: Display) -> bool:
+    def _start(self, node: PlanNode, display: Display) -> bool:
         """Claim and start `node`; False when another orchestrator won it."""
-        dead = info.lease_owner if (info.state == RUNNING and _owner_dead(info.lease_owner)) else None
         commit, dirty = code_version()
+        before = self.view.state(node.key)
         if not self.store.claim(node.key, self.owner, self.lease, host=socket.gethostname(),
                                 retry_failed=self.retry_failed and node.key not in self._attempted,
-                                code=(commit, dirty), dead_owner=dead):
+                                code=(commit, dirty)):
+            self.view.recheck([node.key])
             return False
         self._attempted.add(node.key)
+        self.view.set(node.key, RUNNING, self.owner, self.clock() + self.lease)
         with self._lock:
             self._held.add(node.key)
         task = self._task(node)
+        info = self.store.node(node.key)   # the job id an earlier (dead) owner stored, and the attempt count
         done = read_result(task.run_dir)
         if done is not None and done.get("status") == "ok":
             # the job finished but its orchestrator died before recording it: same key, same folder, same result
             self._record(node, _Finished(task, done), display)
             return True
         job = None
-        if info.state == RUNNING and info.job_id:  # taken over from a dead orchestrator: its job may live on
+        if before == RUNNING and info.job_id:  # taken over from a dead orchestrator: its job may live on
             job = self.executor.attach(info.job_id, task)
             if job is not None:
                 display.event(f"attach  {node.name} (job {job.job_id})")
@@ -298,10 +364,10 @@ class Scheduler:
                 job = self.executor.submit(task)
             except Exception as exc:
                 self._drop(node.key)
-                self.store.finish(node.key, self.owner, FAILED, error=f"cannot start the job: {exc}")
+                self._finish(node.key, FAILED, error=f"cannot start the job: {exc}")
                 display.event(f"FAILED  {node.name}: cannot start the job: {exc}")
                 return True
-            display.event(f"start   {node.name}" + (f" (attempt {info.attempts + 1})" if info.attempts else ""))
+            display.event(f"start   {node.name}" + (f" (attempt {info.attempts})" if info.attempts > 1 else ""))
         self.store.set_job(node.key, self.owner, job.job_id, str(task.run_dir))
         self.running[node.key] = job
         return True
@@ -318,6 +384,9 @@ class Scheduler:
         beater.start()
         try:
             return self._loop(plan, display)
+        except StoreUnavailable:
+            self._abandon(display)
+            raise
         except BaseException:
             self._stop_all(display)
             raise
@@ -332,6 +401,11 @@ class Scheduler:
         priority = critical_path(plan)
         order = sorted(plan.nodes, key=lambda k: (-priority[k], k))
         ran: list[str] = []
+        view = self.view = StateView(self.store, list(plan.nodes))
+        missing = [k for k in plan.nodes if k not in view.rows]
+        if missing:
+            raise StereoError(f"{len(missing)} node(s) of the plan are not in the store (add_nodes first)")
+        seen_version, next_refresh, blocked = -1, 0.0, set()
         while True:
             with self._lock:
                 lost, self._lost = self._lost, set()
@@ -341,68 +415,86 @@ class Scheduler:
                 if job is not None:
                     display.event(f"lost    {plan.nodes[key].name}: another orchestrator took it over")
                     job.cancel()
+                view.recheck([key])
             for key, job in list(self.running.items()):
                 if job.done():
                     self._record(plan.nodes[key], job, display)
                     ran.append(key)
                     del self.running[key]
-            info = {n.key: n for n in self.store.nodes(list(plan.nodes))}
-            blocked = self._blocked(plan, info)
+            now = time.monotonic()
+            tick = now >= next_refresh   # also re-plans: a lease may have run out without any change
+            if tick:
+                view.refresh()
+                self._recheck_expired(plan, view)
+                next_refresh = now + self.store_poll
             started = False
-            for key in order:
-                if key in self.running or key in blocked:
-                    continue
-                n = info[key]
-                if not self._claimable(n):
-                    continue
-                node = plan.nodes[key]
-                if not all(info[d].state == DONE for d in node.deps if d in info):
-                    continue
-                finished = read_result(self.runs_dir / key)
-                if not (finished and finished.get("status") == "ok") and not self.executor.free_for(self._probe(node)):
-                    continue
-                started |= self._start(node, n, display)
-            done = sum(1 for n in info.values() if n.state == DONE)
+            if view.version != seen_version or tick:
+                seen_version = view.version
+                blocked = self._blocked(plan, view)
+                for key in order:
+                    if key in self.running or key in blocked or not self._claimable(key, view):
+                        continue
+                    node = plan.nodes[key]
+                    if not all(view.state(d) == DONE for d in node.deps if d in view.rows):
+                        continue
+                    finished = read_result(self.runs_dir / key)
+                    if not (finished and finished.get("status") == "ok") and \
+                            not self.executor.free_for(self._probe(node)):
+                        continue
+                    started |= self._start(node, display)
+            done = sum(1 for k in plan.nodes if view.state(k) == DONE)
             display.update(done, {k: (plan.nodes[k], self.runs_dir / k) for k in self.running})
             if started:
                 continue
-            if not self.running and self._finished(plan, info, blocked):
+            if not self.running and self._finished(plan, view, blocked):
                 report = RunReport(ran=ran)
+                failed = [k for k in plan.nodes if view.state(k) != DONE and k not in blocked]
+                errors = {n.key: n.error for n in self.store.nodes(failed)} if failed else {}
                 for key in plan.nodes:
-                    n = info[key]
-                    if n.state == DONE:
+                    if view.state(key) == DONE:
                         report.done.append(key)
                     elif key in blocked:
                         report.blocked.append(key)
                     else:
-                        report.failed[key] = n.error or n.state
+                        report.failed[key] = errors.get(key) or view.state(key)
                 display.update(done, {}, force=True)
                 return report
             time.sleep(self.poll)
+
+    def _recheck_expired(self, plan: Plan, view: StateView) -> None:
+        """Another owner's node whose lease seems to have run out: read its lease again (one query for all),
+        since heartbeats are not logged; a really expired one is then claimable."""
+        now = self.clock()
+        stale = [k for k, (state, owner, expires) in view.rows.items()
+                 if state == RUNNING and owner != self.owner and expires is not None and expires < now
+                 and k in plan.nodes]
+        if stale:
+            view.recheck(stale)
 
     def _probe(self, node: PlanNode) -> Task:
         return Task(key=node.key, kind=node.kind, name=node.name, spec=node.spec, run_dir=self.runs_dir / node.key,
                     gpus=node.gpus)
 
-    def _claimable(self, n) -> bool:
-        if n.state in (PENDING, INTERRUPTED):
+    def _claimable(self, key: str, view: StateView) -> bool:
+        state, owner, expires = view.rows[key]
+        if state in (PENDING, INTERRUPTED):
             return True
-        if n.state == FAILED:
-            return self.retry_failed and n.key not in self._attempted
-        if n.state == RUNNING:
-            return (n.lease_expires is not None and n.lease_expires < self.clock()) or _owner_dead(n.lease_owner)
+        if state == FAILED:
+            return self.retry_failed and key not in self._attempted
+        if state == RUNNING:
+            return owner != self.owner and expires is not None and expires < self.clock()
         return False
 
-    def _final_failure(self, n) -> bool:
-        return n.state == FAILED and not (self.retry_failed and n.key not in self._attempted)
+    def _final_failure(self, key: str, view: StateView) -> bool:
+        return view.state(key) == FAILED and not (self.retry_failed and key not in self._attempted)
 
-    def _blocked(self, plan: Plan, info: dict) -> set[str]:
+    def _blocked(self, plan: Plan, view: StateView) -> set[str]:
         """Nodes that cannot run because a node they depend on failed for good."""
-        failed = {k for k, n in info.items() if self._final_failure(n)}
-        return plan.descendants(failed) - failed
+        failed = {k for k in plan.nodes if self._final_failure(k, view)}
+        return plan.descendants(failed) - failed if failed else set()
 
-    def _finished(self, plan: Plan, info: dict, blocked: set[str]) -> bool:
-        return all(info[k].state == DONE or k in blocked or self._final_failure(info[k]) for k in plan.nodes)
+    def _finished(self, plan: Plan, view: StateView, blocked: set[str]) -> bool:
+        return all(view.state(k) == DONE or k in blocked or self._final_failure(k, view) for k in plan.nodes)
 
     def _stop_all(self, display: Display) -> None:
         """Ctrl-C / SIGTERM: stop our jobs and mark their nodes interrupted (their checkpoints stay)."""
@@ -413,6 +505,18 @@ class Scheduler:
                 self._drop(key)
                 self.store.release(key, self.owner, INTERRUPTED, error="interrupted")
                 display.event(f"stopped {job.task.name} (interrupted; it resumes on the next run)")
+        self.running.clear()
+
+    def _abandon(self, display: Display) -> None:
+        """The store is gone: jobs that outlive us (Slurm) keep running and are re-attached by the next run;
+        local ones are stopped (they would die with us anyway). Nothing is written to the store."""
+        keeps = getattr(self._executor, "jobs_outlive_orchestrator", False)
+        for key, job in list(self.running.items()):
+            self._drop(key)
+            if not keeps:
+                job.cancel()
+        if keeps and self.running:
+            display.event(f"left {len(self.running)} job(s) running; run the command again to re-attach")
         self.running.clear()
 
 
@@ -446,20 +550,24 @@ def _terminate(signum, frame):
 
 def open_store(config, create: bool = True) -> Store:
     """The store the configuration (or --store / --results) names."""
-    return Store(config.store, create=create)
+    return Store(config.store, create=create, retry_seconds=config.store_retry_seconds)
 
 
 def stored_experiment(store: Store, config):
     """The configuration's experiment row, for commands that only read results (status, export)."""
     experiment = store.experiment(config.name)
     if experiment is None:
-        raise StereoError(f"store {config.store} holds no experiment {config.name!r} (run `orchestrate rank`)")
+        raise StereoError(f"store {config.store_display} holds no experiment {config.name!r} (run `orchestrate rank`)")
     return experiment
 
 
 def register_experiment(store: Store, config) -> int:
     """Record (or refresh) the experiment row: name, protocol, benchmark order and the configuration as data."""
     raw = json.loads(json.dumps(config.raw, default=str)) if config.raw else {}
+    if isinstance(raw.get("store"), str):   # the row keeps no password (nor where its file is)
+        raw["store"] = mask_url(raw["store"])
+    elif isinstance(raw.get("store"), dict) and raw["store"].get("url"):
+        raw["store"] = dict(raw["store"], url=mask_url(raw["store"]["url"]))
     return store.upsert_experiment(config.name, config.protocol, [b.benchmark for b in config.benchmarks], raw)
 
 
@@ -478,7 +586,7 @@ def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_faile
             print(f"rerun: {len(reset)} node(s) reset", file=sys.stderr)
     scheduler = Scheduler(store, executor or (lambda: create_executor(config)), config.runs_dir,
                           lease_seconds=config.executor.lease_seconds, heartbeat_seconds=config.executor.heartbeat,
-                          retry_failed=retry_failed, display=display)
+                          max_attempts=config.executor.max_attempts, retry_failed=retry_failed, display=display)
     try:
         return scheduler.run(plan)
     finally:

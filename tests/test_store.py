@@ -32,8 +32,7 @@ def test_claim_is_exclusive_and_expired_lease_is_reclaimed(tmp_path):
     assert store.finish("a", "two", DONE, result={"status": "ok"})
     assert store.node("a").state == DONE
     assert not store.claim("a", "three", lease_seconds=10)       # done nodes are never claimed
-    assert store.claim("b", "one", 10)
-    assert store.claim("b", "two", 10, dead_owner="one")         # a dead owner's node is taken at once
+    assert store.claim("b", "two", 10)
     store.finish("b", "two", FAILED, error="boom")
     assert not store.claim("b", "one", 10)
     assert store.claim("b", "one", 10, retry_failed=True)

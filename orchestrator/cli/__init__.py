@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import os
 import sys
 
 from stereo.errors import StereoError
@@ -43,10 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from orchestrator.secrets import redact, register_url
+    from orchestrator.store import StoreUnavailable
+    register_url(getattr(args, "store", None))   # its password is masked in every message from here on
+    register_url(os.environ.get("STEREO_STORE_URL"))
     try:
         code = args.func(args)
+    except StoreUnavailable as exc:  # not the user's input: the work done so far is stored; run again later
+        print(f"orchestrate: error: {redact(str(exc))}", file=sys.stderr)
+        return 1
     except StereoError as exc:
-        print(f"orchestrate: error: {exc}", file=sys.stderr)
+        print(f"orchestrate: error: {redact(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("orchestrate: interrupted", file=sys.stderr)

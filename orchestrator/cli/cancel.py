@@ -81,7 +81,7 @@ def run(args) -> int:
     finally:
         store.close()
     if args.json:
-        emit_json({"store": config.store, "cancelled": cancelled, "skipped": skipped})
+        emit_json({"store": config.store_display, "cancelled": cancelled, "skipped": skipped})
         return 0
     for row in cancelled:
         print(f"cancelled {row['name']} (Slurm job {row['job_id']})")

@@ -18,7 +18,8 @@ def emit_json(obj: Any) -> None:
         if isinstance(v, (list, tuple)):
             return [clean(x) for x in v]
         return v
-    sys.stdout.write(json.dumps(clean(obj)) + "\n")
+    from orchestrator.secrets import redact
+    sys.stdout.write(redact(json.dumps(clean(obj))) + "\n")   # no store password, whatever field carries it
     sys.stdout.flush()
 
 

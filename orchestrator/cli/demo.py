@@ -129,7 +129,7 @@ def run(args) -> int:
             global_args += ["--store", args.store]
         report_code = cli_main(global_args + ["report"])
     if args.json:
-        emit_json({"experiment": config.name, "exit": code, "config": str(config_path), "store": config.store,
+        emit_json({"experiment": config.name, "exit": code, "config": str(config_path), "store": config.store_display,
                    "ranking": outcome["ranking"], "mixes": outcome["mixes"], "report_exit": report_code})
     elif not args.quiet:
         print(BANNER, file=sys.stderr)

@@ -65,7 +65,7 @@ def run(args) -> int:
     for r in rows:
         counts[r["state"]] = counts.get(r["state"], 0) + 1
     if args.json:
-        emit_json({"experiment": config.name, "store": config.store, "counts": counts, "nodes": rows})
+        emit_json({"experiment": config.name, "store": config.store_display, "counts": counts, "nodes": rows})
         return 0
     print(f"{'node':<28} {'kind':<9} {'state':<12} {'progress':<22} {'time':>8}  {'key':<20} note")
     for r in rows:

@@ -24,6 +24,8 @@ from orchestrator.executors.base import JOB_LOG, Executor, Job, JobState, Task, 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PARENT_ENV = "ORCHESTRATOR_PARENT_PID"
+UNKNOWN_EXIT = -1000   # a process that is not our child ended: gone, exit status unknown
+NO_JOB_ENV = ("STEREO_STORE_URL",)   # jobs never touch the store: its URL (and password) stays out of them
 
 
 def detect_gpus() -> list[str]:
@@ -57,6 +59,7 @@ class ForkServer:
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
                                      preexec_fn=_parent_death_signal)
         self.exits: dict[int, int] = {}
+        self.closed = False   # the server's output ended: it died (or was closed); no more exit reports come
         self._replies: "queue.Queue[dict]" = queue.Queue()
         self._lock = threading.Lock()
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -82,6 +85,7 @@ class ForkServer:
                 self.exits[int(msg["exit"])] = int(msg["status"])
             else:
                 self._replies.put(msg)
+        self.closed = True
         self._replies.put({"closed": True})
 
     def _reply(self, timeout: float) -> dict:
@@ -91,7 +95,20 @@ class ForkServer:
             raise RuntimeError("fork server did not answer") from None
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self.proc.poll() is None and not self.closed
+
+    def poller(self, pid: int, run_dir: Path) -> Callable[[], int | None]:
+        """Exit status of a forked job: from the server's reports; once the server is dead (its children got
+        SIGTERM by the parent-death signal), from /proc: gone means UNKNOWN_EXIT, never 'running forever'."""
+        orphan = _proc_poll(pid, Path(run_dir).resolve())
+
+        def poll() -> int | None:
+            closed = self.closed          # read before the reports: every report came before the close
+            code = self.exits.get(pid)
+            if code is not None:
+                return code
+            return orphan() if closed or self.proc.poll() is not None else None
+        return poll
 
     def spawn(self, run_dir: Path, env: dict, log: Path) -> int:
         self.wait_ready()
@@ -122,6 +139,7 @@ class LocalJob(Job):
         super().__init__(task, f"local:{socket.gethostname()}:{pid}")
         self.pid, self.executor, self.resources, self._poll = pid, executor, resources, poll
         self.returncode: int | None = None
+        self.note = ""          # how an unknown exit came about (its fork server died ...)
         self._cancelled = False
         self._state: JobState | None = None
 
@@ -149,6 +167,8 @@ class LocalJob(Job):
         rc = self.returncode
         if rc is None:
             return ""
+        if rc == UNKNOWN_EXIT:
+            return f", process {self.pid} gone, exit status unknown" + (f" ({self.note})" if self.note else "")
         if rc < 0:
             try:
                 return f", killed by {signal.Signals(-rc).name}"
@@ -177,15 +197,15 @@ class LocalJob(Job):
 
 
 def _proc_poll(pid: int, run_dir: Path) -> Callable[[], int | None]:
-    """Exit status of a process that is not our child: None while it runs in `run_dir`, else -1 (unknown)."""
+    """Exit status of a process that is not our child: None while it runs in `run_dir`, else UNKNOWN_EXIT."""
     def poll() -> int | None:
         try:
             stat = Path(f"/proc/{pid}/stat").read_text()
             if stat.split(")")[-1].split()[0] == "Z":
-                return -1
-            return None if os.readlink(f"/proc/{pid}/cwd") == str(run_dir) else -1
+                return UNKNOWN_EXIT
+            return None if os.readlink(f"/proc/{pid}/cwd") == str(run_dir) else UNKNOWN_EXIT
         except OSError:
-            return -1
+            return UNKNOWN_EXIT
     return poll
 
 
@@ -263,6 +283,8 @@ class LocalExecutor(Executor):
         if not self.warm:
             return None
         if self._fork is None or not self._fork.alive():
+            if self._fork is not None:   # it died (killed from outside): a new one serves the next jobs
+                self._fork.close()
             try:
                 self._fork = ForkServer(self.python, self._environment_base())
             except (OSError, RuntimeError):
@@ -276,7 +298,7 @@ class LocalExecutor(Executor):
         return self
 
     def _environment_base(self) -> dict:
-        env = dict(os.environ)
+        env = {k: v for k, v in os.environ.items() if k not in NO_JOB_ENV}
         env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
                                                                if p])
         return env
@@ -296,13 +318,13 @@ class LocalExecutor(Executor):
             env = self._environment(task, gpus)
             ddp = len(gpus) > 1 and task.kind in ("pretrain", "finetune", "mix", "segment")
             server = None if ddp else self._server()
-            pid = None
+            pid, forked = None, False
             if server is not None:
                 try:
                     pid = server.spawn(task.run_dir, env, task.run_dir / JOB_LOG)
-                    poll = lambda: server.exits.get(pid)  # noqa: E731
-                except (OSError, RuntimeError, ValueError):  # the server died: plain processes from now on
-                    self.warm, pid = False, None
+                    poll, forked = server.poller(pid, task.run_dir), True
+                except (OSError, RuntimeError, ValueError):  # the server died while starting: a plain process
+                    self._fork, pid = None, None
             if pid is None:
                 cmd = [self.python, "-m", "orchestrator.jobs", str(task.run_dir)]
                 if ddp:
@@ -317,6 +339,8 @@ class LocalExecutor(Executor):
             self._give_back(resources)
             raise
         job = LocalJob(task, pid, self, resources, poll)
+        if forked:
+            job.note = "its fork server died"
         self._jobs[pid] = job
         return job
 

@@ -56,7 +56,19 @@ REQUEUE_STATES = {"PREEMPTED", "TIMEOUT", "CANCELLED", "NODE_FAIL", "BOOT_FAIL",
 RUNNING_STATES = {"RUNNING", "COMPLETING", "STAGE_OUT", "SUSPENDED", "SIGNALING"}
 PENDING_STATES = {"PENDING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "RESIZING", "CONFIGURING", "STOPPED",
                   "RESV_DEL_HOLD"}
-LOST_AFTER_S = 600.0                  # a job neither squeue nor sacct knows for this long is lost
+LOST_AFTER_S = 600.0                  # a job neither squeue nor sacct has ever known for this long is lost
+VANISHED_AFTER_POLLS = 5              # a job Slurm knew that then neither squeue nor sacct knows: lost after
+VANISHED_MIN_S = 30.0                 # this many polls, and at least this many seconds (accounting hiccups)
+
+
+def vanished(seen: bool, submitted: float, unknown_since: float | None, now: float, poll_s: float) -> bool:
+    """Whether a job Slurm does not know (any more) counts as lost: one it has reported before after a few
+    polls without a trace, one it never reported only after LOST_AFTER_S (accounting may lag behind sbatch)."""
+    if unknown_since is None:
+        return False
+    if seen:
+        return now - unknown_since >= max(VANISHED_AFTER_POLLS * poll_s, VANISHED_MIN_S)
+    return now - submitted > LOST_AFTER_S
 
 
 class CancelRequested(KeyboardInterrupt):
@@ -286,6 +298,8 @@ class SlurmJob(Job):
         self._cancelled = False
         self._final: JobState | None = None
         self.slurm_state = "PENDING" if final is None else "UNKNOWN"
+        self.seen = False                      # Slurm has reported this job at least once
+        self.unknown_since: float | None = None
         self.history = [self.job_id]
         if final is not None:
             self._final = final
@@ -299,6 +313,10 @@ class SlurmJob(Job):
             raise CancelRequested(f"`orchestrate cancel` cancelled {self.task.name} (Slurm job {self.job_id})")
         self.slurm_state = self.executor.cache.state(self.job_id)
         base = self.slurm_state.split("+")[0]
+        if base == "UNKNOWN":
+            self.unknown_since = self.unknown_since or time.time()
+        else:
+            self.seen, self.unknown_since = True, None
         if base in RUNNING_STATES:
             return JobState.RUNNING
         if base in PENDING_STATES:
@@ -306,7 +324,7 @@ class SlurmJob(Job):
         if base == "UNKNOWN":
             if read_result(self.task.run_dir) is not None:
                 return self._finish(JobState.DONE)
-            if time.time() - self.submitted > LOST_AFTER_S:
+            if vanished(self.seen, self.submitted, self.unknown_since, time.time(), self.executor.cache.interval):
                 return self._finish(JobState.LOST)
             return JobState.PENDING
         if base in FINISHED_OK or read_result(self.task.run_dir) is not None:
@@ -340,7 +358,7 @@ class SlurmJob(Job):
             return self._final
         self.job_id = job_id
         self.history.append(self.job_id)
-        self.submitted = time.time()
+        self.submitted, self.seen, self.unknown_since = time.time(), False, None
         self.executor.cache.watch(self.job_id)
         self.executor.on_resubmit(self)
         return JobState.PENDING
@@ -379,6 +397,7 @@ class SlurmExecutor(Executor):
     """Submits each task as a Slurm job; Slurm decides where and when it runs."""
 
     name = "slurm"
+    jobs_outlive_orchestrator = True   # a stopped orchestrator (store gone) leaves them; the next one re-attaches
 
     def __init__(self, folder: Path, options: Mapping[str, Any] | None = None, max_running: int | None = None):
         self.options = check_options(options or {})
@@ -461,6 +480,7 @@ class SlurmExecutor(Executor):
         executor.update_parameters(**params)
         distributed = task.kind in TRAINING_KINDS and params["tasks_per_node"] * params["nodes"] > 1
         env = {k: str(v) for k, v in task.env.items()}
+        env["STEREO_STORE_URL"] = ""   # sbatch copies our environment: jobs never need the store (nor its password)
         env.setdefault("ORCHESTRATOR_THREADS", str(params["cpus_per_task"]))
         env.setdefault("PYTHONUNBUFFERED", "1")
         with _environment(env):
