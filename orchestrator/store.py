@@ -229,9 +229,9 @@ def _retrying(method):
                 if not _transient(exc, self.engine.dialect.name):
                     raise
                 if time.monotonic() + delay > deadline:
+                    why = (str(exc.orig).strip().splitlines() or [type(exc).__name__])[0]
                     raise StoreUnavailable(
-                        f"store {self.display_url} unreachable for {self.retry_seconds:g} s "
-                        f"({redact(str(exc.orig).strip().splitlines()[0] if str(exc.orig).strip() else type(exc).__name__)})"
+                        f"store {self.display_url} unreachable for {self.retry_seconds:g} s ({redact(why)})"
                         f"; stopping (running Slurm jobs go on; run the command again to re-attach)") from None
                 self.transient_errors += 1
                 time.sleep(delay)

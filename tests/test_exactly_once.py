@@ -153,3 +153,16 @@ def test_heartbeat_must_be_below_the_lease(tmp_path, capsys):
     cfg = tiny_experiment(tmp_path, extra={"executor.max_attempts": 0})
     assert main(["--config", str(cfg), "rank", "--quiet"]) == 2
     assert "key executor.max_attempts" in capsys.readouterr().err
+
+
+def test_a_dropped_postgresql_connection_is_replaced(pg_url):  # noqa: F811
+    from sqlalchemy import create_engine, text
+    store = Store(pg_url)
+    store.add_nodes([_node("a")])
+    with store.engine.connect() as con:   # the pooled connection the next call reuses
+        pid = con.execute(text("select pg_backend_pid()")).scalar()
+    admin = create_engine(pg_url)
+    with admin.begin() as con:            # the server drops it (a restart, an idle timeout, a failover)
+        assert con.execute(text("select pg_terminate_backend(:p)"), {"p": pid}).scalar()
+    admin.dispose()
+    assert store.claim("a", "me", 60) and store.node("a").lease_owner == "me"

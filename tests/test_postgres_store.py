@@ -114,8 +114,8 @@ def test_claims_are_exclusive_and_leases_expire(url):
     assert (node.state, node.attempts, node.host, node.result["outputs"], node.seconds) == \
         (DONE, 2, "hostB", {"x": 1}, 2.0)
     assert not store.claim("k000", "hostC:3:c", 30)                     # done nodes are never claimed again
-    assert store.claim("k001", "hostA:1:a", 30, dead_owner=None)
-    assert store.claim("k001", "hostC:3:c", 30, dead_owner="hostA:1:a")  # its owner is known to be gone
+    assert store.claim("k001", "hostC:3:c", 30)
+    assert not store.claim("k001", "hostA:1:a", 30)                     # a live lease, whoever asks
     store.release("k001", "hostC:3:c", INTERRUPTED, error="interrupted")
     assert store.node("k001").state == INTERRUPTED
     assert store.claim("k001", "hostA:1:a", 30)
@@ -228,7 +228,7 @@ def test_two_orchestrators_on_one_postgresql_store_run_each_node_once(tmp_path, 
         [(n.name, n.state, n.attempts, n.lease_owner) for n in nodes] + [o[1][-3000:] for o in outs]
     for n in nodes:   # one process per node ever started in its run folder
         assert len((Path(n.run_dir) / "attempts.jsonl").read_text().splitlines()) == 1
-    owners = {n.lease_owner.rsplit(":", 2)[1] for n in nodes}
-    assert owners <= {str(p.pid) for p in procs}
+    owners = {n.lease_owner for n in nodes}   # random tokens (never a pid), one per orchestrator at most
+    assert 1 <= len(owners) <= 2 and all(len(o) == 32 and int(o, 16) >= 0 for o in owners)
     rankings = [json.loads(o[0])["entries"] for o in outs]
     assert rankings[0] == rankings[1] and [e["dataset"] for e in rankings[0]] == ["alpha"]

@@ -47,7 +47,7 @@ def _vocabulary(store, experiment: str | None) -> tuple[list[str] | None, dict[s
     if exp is None:
         if experiment:
             from orchestrator.report.render import ReportError
-            raise ReportError(f"store {store.url} holds no experiment named {experiment!r}")
+            raise ReportError(f"store {store.display_url} holds no experiment named {experiment!r}")
         return None, {}, {}
     datasets = config_datasets(exp.config or {})
     labels = {}

@@ -171,7 +171,7 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     if exp is None:
         known = ", ".join(e.name for e in store.experiments()) or "none"
         what = f"no experiment named {experiment!r}" if experiment else "no experiment"
-        raise ReportError(f"store {store.url} holds {what} (experiments: {known}); run `orchestrate rank` first")
+        raise ReportError(f"store {store.display_url} holds {what} (experiments: {known}); run `orchestrate rank` first")
     config = exp.config or {}
     bench = list(exp.benchmarks or [])
     if benchmarks:
