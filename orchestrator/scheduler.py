@@ -245,6 +245,7 @@ class Scheduler:
         self._lost: set[str] = set()       # keys whose lease another orchestrator took
         self._lock = threading.Lock()
         self.view: StateView | None = None
+        self._unavailable: StoreUnavailable | None = None   # set by the heartbeat thread
 
     @property
     def executor(self) -> Executor:
@@ -281,7 +282,10 @@ class Scheduler:
                 continue
             try:
                 kept = self.store.heartbeat(keys, self.owner, self.lease)
-            except Exception:  # a busy or briefly unreachable store: try again at the next beat
+            except StoreUnavailable as exc:  # retried for store.retry_seconds already: the loop stops on it
+                self._unavailable = exc
+                continue
+            except Exception:  # anything else: try again at the next beat
                 continue
             with self._lock:
                 self._lost.update(k for k in keys if k not in kept and k in self._held)
@@ -407,6 +411,8 @@ class Scheduler:
             raise StereoError(f"{len(missing)} node(s) of the plan are not in the store (add_nodes first)")
         seen_version, next_refresh, blocked = -1, 0.0, set()
         while True:
+            if self._unavailable is not None:   # our leases cannot be renewed: stop rather than run unowned
+                raise self._unavailable
             with self._lock:
                 lost, self._lost = self._lost, set()
             for key in lost:  # our lease was taken (we stalled past it): stop duplicating the work

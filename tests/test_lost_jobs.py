@@ -66,11 +66,12 @@ def _iters(run_dir: Path) -> list[int]:
     return [json.loads(line)["iter"] for line in (run_dir / "log.jsonl").read_text().splitlines() if line.strip()]
 
 
-def _start_rank(tmp_path: Path, max_attempts: int):
+def _start_rank(tmp_path: Path, max_attempts: int, extra: dict | None = None):
     """`rank` on a tiny experiment with a long pretraining, as its own process: (store, process, pretrain node,
     its run folder) once the pretrain node is in the store."""
     cfg = tiny_experiment(tmp_path, train=("alpha",), benchmarks=(("bench1", "eth3d"),), iters=300,
-                          checkpoint_every=10, slots=1, extra={"executor.max_attempts": max_attempts})
+                          checkpoint_every=10, slots=1,
+                          extra={"executor.max_attempts": max_attempts, **(extra or {})})
     store = Store(f"sqlite:///{tmp_path / 'results' / 'experiments.db'}")
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator", "--config", str(cfg), "rank", "--quiet"],
                             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
@@ -124,22 +125,27 @@ def test_a_job_lost_more_often_than_allowed_fails_with_what_happened(tmp_path):
     assert "gave up after 1 attempts" in node.error and "executor.max_attempts" in node.error
 
 
+@pytest.mark.slow
 def test_a_store_that_stays_locked_ends_the_orchestrator_with_exit_1(tmp_path):
-    cfg = tiny_experiment(tmp_path, train=("alpha",), benchmarks=(("bench1", "eth3d"),),
-                          extra={"store": {"retry_seconds": 1}})
-    db = tmp_path / "results" / "experiments.db"
-    Store(f"sqlite:///{db}").close()
-    con = sqlite3.connect(db, timeout=0)
-    con.execute("BEGIN EXCLUSIVE")                            # another program holds the file for good
+    store, proc, pretrain, run_dir = _start_rank(tmp_path, 3, extra={"store": {"retry_seconds": 2}})
+    con = None
     try:
-        out = subprocess.run([sys.executable, "-m", "orchestrator", "--config", str(cfg), "rank", "--quiet"],
-                             env=ENV, capture_output=True, text=True,
-                             cwd=REPO, timeout=300)
+        found = _wait("the job", lambda: _fork_server_and_job(proc.pid, run_dir), proc)
+        con = sqlite3.connect(tmp_path / "results" / "experiments.db", timeout=30)
+        con.execute("BEGIN EXCLUSIVE")        # another program holds the file for good: no heartbeat gets through
+        _, err = proc.communicate(timeout=120)
     finally:
-        con.rollback()
-        con.close()
-    assert out.returncode == 1, out.stderr[-3000:]
-    assert "unreachable for 1 s (database is locked)" in out.stderr and "Traceback" not in out.stderr
+        if con is not None:
+            con.rollback()
+            con.close()
+        if proc.poll() is None:
+            proc.kill()
+    err = err.decode()
+    assert proc.returncode == 1, err[-3000:]
+    assert "unreachable for 2 s (database is locked)" in err and "Traceback" not in err
+    time.sleep(0.5)
+    assert not Path(f"/proc/{found[1]}").exists()        # its local job was stopped with it
+    assert store.node(pretrain.key).state == "running"     # nothing written; the lease runs out for the next run
 
 
 def test_a_slurm_job_that_vanished_is_lost_after_a_few_polls_a_new_one_only_after_long():
