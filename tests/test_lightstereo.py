@@ -185,6 +185,7 @@ def test_pretrain_checkpoint_feeds_evaluation_jobs_with_the_configured_model(sha
         run_node(spec, tmp_path / "run2")
 
 
+@pytest.mark.slow
 @pytest.mark.shared_data
 def test_a_few_training_steps_on_real_sceneflow_lower_the_loss(shared_data):
     from contextlib import nullcontext
