@@ -432,8 +432,7 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
         transform = Compose([AddSuperpixels(superpixel_cache or out_dir.parent / SUPERPIXEL_CACHE), transform])
     data = dataset.with_transform(transform)
     sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, stop, info.rank, info.world_size)
-    if config.workers == 0:
-        keep_freed_memory()  # the main process decodes: same allocator setting as the workers get
+    keep_freed_memory()  # reuse freed memory: the model's large activations (and decoding when workers == 0)
     loader = DataLoader(data, batch_sampler=sampler, num_workers=config.workers, collate_fn=collate,
                         pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed),
                         worker_init_fn=init_loader_worker)

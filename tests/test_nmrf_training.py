@@ -155,3 +155,16 @@ def test_a_few_training_steps_lower_the_loss(shared_data, tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert np.isfinite(losses).all() and losses[1] < 0.9 * losses[0], losses
+
+
+def test_proposal_loss_by_hand():
+    from stereo.models.nmrf.loss import proposal_loss
+    proposals = torch.tensor([[10.0, 20.0, 30.0, 40.0], [20.0, 50.0, 60.0, 70.0]])
+    modes = torch.tensor([[21.0, 0.0, 9.5, 100.0],    # one-to-one: 9.5→10, 21→20, 100→40 (30 is left over)
+                          [21.0, 25.0, 0.0, 0.0]])    # 25 is within 8 px of the closer mode 21: dropped
+    # smooth L1: 0.5·0.5² + 0.5·1² + (60 − 0.5) in row 1, 0.5·1² in row 2; four supervised modes
+    expected = (0.125 + 0.5 + 59.5 + 0.5) / 4
+    assert float(proposal_loss(proposals, modes, max_disp=192)) == pytest.approx(expected, rel=1e-6)
+    # modes at or beyond 192 are not supervised (the 100 above is; 250 is not)
+    modes[0, 3] = 250.0
+    assert float(proposal_loss(proposals, modes, max_disp=192)) == pytest.approx((0.125 + 0.5 + 0.5) / 3, rel=1e-6)

@@ -20,6 +20,7 @@ WEIGHTS = {"proposal_disp": 1.0, "init": 1.0,
            "loss_coarse_disp_3": 1.4, "loss_coarse_disp_4": 1.4,
            "loss_disp_5": 1.4, "loss_disp_6": 1.4, "loss_disp_7": 1.6, "loss_disp_8": 2.0, "loss_disp": 2.0}
 PROPOSAL_MAX_DISP = 320   # modes and initial-distribution targets at or beyond this are ignored
+UNSUPERVISED_FROM = 512   # upstream's SceneFlow validity (disp < 512): larger values are not ground truth
 MODE_NMS = 8              # a mode within this many px of a closer (better matched) mode is dropped
 
 
@@ -108,7 +109,7 @@ def loss_terms(output: dict, disp: torch.Tensor, valid: torch.Tensor, super_pixe
     def plane(t):
         return t[:, 0] if t.dim() == 4 else t
     gt = plane(disp).float().clone()
-    gt[~plane(valid).bool()] = 0
+    gt[~plane(valid).bool() | (gt >= UNSUPERVISED_FROM)] = 0
     labels = plane(super_pixel_label)
     modes = downsample_disp(gt, labels).reshape(-1, 4)
     proposals = (output["proposal"] * 8).reshape(-1, output["proposal"].shape[-1])
