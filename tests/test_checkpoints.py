@@ -128,6 +128,10 @@ def test_a_checkpoint_naming_an_import_path_is_never_imported(tmp_path, monkeypa
     assert "never decides what code runs" in capsys.readouterr().err
     assert main(args + ["--model", "corr2d-s"]) == 2
     assert "holds model 'sideeffect_model:build', not 'corr2d-s'" in capsys.readouterr().err
+    torch.save({"model_name": "sideeffect_model:build", "model_args": {"target": "sideeffect_model:build"},
+                "model_state": tiny().state_dict()}, path)                   # the import path smuggled in as an argument
+    assert main(args + ["--model", "target"]) == 2
+    assert "model 'target' needs target='package.module:callable'" in capsys.readouterr().err
     assert not mark.exists() and "sideeffect_model" not in sys.modules
 
 

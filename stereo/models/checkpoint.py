@@ -202,8 +202,9 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
             raise ModelError(f"checkpoint {path} names the import-path model {recorded!r}; a checkpoint never "
                              f"decides what code runs: name the model (--model M, or the configuration's model)")
         model_name = recorded
-    if model_args is None:
-        model_args = dict(obj["model_args"]) if layout == "stereo" and isinstance(obj["model_args"], dict) else {}
+    if model_args is None:   # the file's arguments are data; `target` (an import path) is never taken from them
+        recorded_args = obj["model_args"] if layout == "stereo" and isinstance(obj["model_args"], dict) else {}
+        model_args = {k: v for k, v in recorded_args.items() if k != "target"}
     model_args = {k: v for k, v in model_args.items() if k not in INIT_ONLY_ARGS}
     model_name, model_args = canonical_name(model_name, model_args)   # the `target` spelling → its import path
     check_recorded_model(path, recorded, model_name)
