@@ -80,7 +80,7 @@ class ConvStem(nn.Module):
 
     def forward(self, x):
         c = self.fc(self.stem(x))
-        return c.flatten(2).transpose(1, 2)
+        return c.flatten(2).transpose(1, 2).contiguous()  # token-major: the residual adds stay sequential
 
 
 class DeformNeck(nn.Module):
@@ -102,7 +102,7 @@ class DeformNeck(nn.Module):
         query = self.stem(image)
         for level, (feat, fc, extractor) in enumerate(zip(features, self.fcs, self.extractors)):
             scale = 4 * 2 ** level
-            tokens = fc(feat.flatten(2).transpose(1, 2))
+            tokens = fc(feat.flatten(2).transpose(1, 2).contiguous())
             query = extractor(query, ref, tokens, (h // scale, w // scale), H, W)
         B, _, C = query.shape
         return query.transpose(1, 2).reshape(B, C, H, W)

@@ -74,8 +74,8 @@ class NeighbourWindowAttention(nn.Module):
         q5, k5 = q.view(Bw, h, P, N, d), k.view(Bw, h, P, N, d)
         by_query = torch.einsum("bhpnc,pqhc->bhpnq", q5, k_embed)          # [Bw, h, P, N, P]
         by_key = torch.einsum("bhqmc,pqhc->bhpqm", k5, q_embed)            # [Bw, h, P, P, N]
-        attn = (q @ k.transpose(-2, -1)).view(Bw, h, P, N, P, N) + by_query.unsqueeze(-1) + by_key.unsqueeze(3)
-        attn = attn.view(Bw, h, T, T)
+        attn = (q @ k.transpose(-2, -1)).view(Bw, h, P, N, P, N)
+        attn = attn.add_(by_query.unsqueeze(-1)).add_(by_key.unsqueeze(3)).view(Bw, h, T, T)
         if mask is not None:
             attn = (attn.view(B, -1, self.num_heads, T, T) + mask[None, :, None]).view(-1, self.num_heads, T, T)
         attn = F.softmax(attn, dim=-1, dtype=attn.dtype)
