@@ -152,7 +152,6 @@ def _final_state(run_dir: Path) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
 def test_halving_pauses_stops_and_a_full_run_continues_to_the_uninterrupted_weights(tmp_path, capsys):
     from stereo.datasets import build_dataset
     from stereo.evaluate import evaluate

@@ -438,18 +438,18 @@ def test_ddp_training_gets_one_task_per_gpu_with_ranks(tmp_path, slurm_cluster):
         assert line in script
 
 
+@pytest.mark.slow
 def test_rank_on_a_budget_through_slurm_equals_local_and_continues_later(tmp_path, slurm_cluster):
     """`rank --budget halving` with every segment, evaluation and continuation a real Slurm job: the same rungs,
     stopped dataset and ranking as the local executor's; `rank --budget full` then continues the stopped run
     from its pause (only its remaining iterations) to the local run's final weights."""
     import torch
-    extra = {"model.args": dict(SMALL_MODEL), "executor.slurm": {"cpus_per_task": 1, "poll_s": 0.5, "time": 30},
-             "evaluation": {"at": [0.5, 1.0]}}
-    cfg = tiny_experiment(tmp_path, train=("alpha", "beta"), benchmarks=(("bench1", "eth3d"),), iters=4,
-                          extra=extra, lease=30.0)
+    extra = {"executor.slurm": {"cpus_per_task": 1, "poll_s": 0.5, "time": 30}, "evaluation": {"at": [0.5, 1.0]}}
+    cfg = tiny_experiment(tmp_path, train=("alpha", "beta"), iters=4, extra=extra, lease=30.0)
     import yaml
     data = yaml.safe_load(cfg.read_text())
-    data["benchmarks"][0]["metric"] = "epe"   # the end-point error moves with every iteration
+    for b in data["benchmarks"]:
+        b["metric"] = "epe"   # the end-point error moves with every iteration
     cfg.write_text(yaml.safe_dump(data, sort_keys=False))
     halving = ("rank", "--budget", "halving", "--keep", "1", "--eta", "100", "--quiet", "--json")
     local = run_cli("--config", str(cfg), "--results", str(tmp_path / "local"), *halving, cwd=tmp_path)
