@@ -191,7 +191,8 @@ def test_rank_through_slurm_reattaches_after_kill_and_equals_local(tmp_path, slu
     """Every node a real Slurm job; the orchestrator SIGKILLed while the pretrain job runs and started again
     re-attaches (one job per node in sacct); the results equal the local executor's (same seeds)."""
     since = time.time()
-    cfg = experiment(tmp_path, pre_iters=40)
+    # a lease the pretrain job outlives: the second orchestrator takes the node over once it has run out
+    cfg = experiment(tmp_path, pre_iters=40, lease=6.0)
     local = run_cli("--config", str(cfg), "--results", str(tmp_path / "local"), "rank", "--quiet", "--json",
                     cwd=tmp_path)
     assert local.returncode == 0, local.stderr
