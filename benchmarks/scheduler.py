@@ -317,7 +317,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.load:
         for mode, r in measure_load(args.nodes, args.seconds).items():
-            print(f"{mode:>5}: {r['queries_per_min']:10.0f} queries/min {r['bytes_per_min'] / 1e6:10.2f} MB/min "
+            print(f"{mode:>5}: {r['queries_per_min']:10.0f} queries/min {r['bytes_per_min'] / 1e3:10.1f} kB/min "
                   f"({r['nodes_done']} nodes done in {r['seconds']:.0f} s)")
         return
     print(f"{'slots':>5} {'nodes':>5} {'makespan h':>10} {'bound h':>8} {'ratio':>6} {'rigid bound h':>13} "

@@ -325,9 +325,9 @@ def test_a_preempted_training_is_requeued_by_slurm_and_resumes(tmp_path, slurm_c
 
 def test_a_failing_job_is_stored_as_failed_with_its_slurm_log(tmp_path, slurm_cluster):
     cfg = experiment(tmp_path)
-    key = pretrain_key(cfg)
-    image = tmp_path / "data" / "pre" / "0_l.png"   # broken with its size kept: same plan, the job cannot read it
+    image = tmp_path / "data" / "pre" / "0_l.png"   # broken with its size kept: the job cannot read it
     image.write_bytes(b"\0" * image.stat().st_size)
+    key = pretrain_key(cfg)                          # (its new modification time gives the node a new key)
     report, store = run_pretrain_only(cfg, tmp_path / "results")
     assert report.exit_code == 1 and key in report.failed
     node = store.node(key)
