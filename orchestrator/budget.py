@@ -150,10 +150,12 @@ def read_standing(store, config, dataset, trained_key: str, iteration: int, iter
         out.error = f"fine-tune {row.state if row else 'not planned'} at iteration {iteration}" + \
             (f": {reason}" if reason else "")
         return out
+    from orchestrator.results import headline
+    metric = {b.benchmark: b.metric for b in config.benchmarks}   # the configured metric, read from the stored ones
     evs = {e.benchmark: e for e in store.evaluations(model_keys=[trained_key])
-           if e.protocol == config.protocol and e.benchmark in benchmarks}
-    out.metrics = {b: evs[b].value if b in evs else None for b in benchmarks}
-    values = image_values(store, {e.id: e.metric for e in evs.values()})
+           if e.protocol.split("+")[0] == config.protocol and e.benchmark in benchmarks}
+    out.metrics = {b: headline(evs[b], metric[b]) if b in evs else None for b in benchmarks}
+    values = image_values(store, {e.id: metric[e.benchmark] for e in evs.values()})
     for b, e in evs.items():
         names = sorted(values[e.id])
         if names:

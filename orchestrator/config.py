@@ -55,6 +55,8 @@ class DatasetConfig:
     synth: Mapping[str, Any] | None = None                     # a pseudo-stereo source synthesised by a plan node
     fingerprint: str = "stat"                                  # stat (path, size, mtime) | content (file bytes)
     line: int | None = None
+    key: str = ""                                              # where it is configured: train[2], pretrain.dataset
+    all_pixels: bool = False                                   # benchmark: score every GT pixel where masks lack
 
     def build(self, **option_fields):
         """The dataset's loader (`StereoDataset`); `option_fields` override the configured options."""
@@ -210,6 +212,7 @@ class ExperimentConfig:
     # dataset fingerprints taken while this configuration is in use, by dataset identity (orchestrator.plan)
     fingerprints: dict = field(default_factory=dict, repr=False, compare=False)
     models: tuple[ModelConfig, ...] = ()
+    lines: Mapping = field(default_factory=dict, repr=False, compare=False)  # key path tuple -> YAML line
 
     def __post_init__(self):
         if not self.models:
@@ -219,6 +222,11 @@ class ExperimentConfig:
     def multi_model(self) -> bool:
         """Several models: node names and row labels then carry the model's label."""
         return len(self.models) > 1
+
+    def fail(self, path: tuple, message: str):
+        """Raise a ConfigError located at a key path of this configuration (its YAML line when known)."""
+        raise ConfigError(message, source=str(self.path or "configuration"), line=_line_of(self.lines, path),
+                          key=_fmt(path))
 
     def all_datasets(self) -> list[DatasetConfig]:
         out = [self.pretrain.dataset] if self.pretrain.dataset else []
@@ -245,13 +253,20 @@ class ExperimentConfig:
             raise ConfigError(f"no schedule.{kind} block", source=str(self.path), key=f"schedule.{kind}") from None
 
     def check_roots(self, datasets: Iterable[DatasetConfig] | None = None) -> None:
-        """Reject datasets whose root does not exist (called by the commands that read the data)."""
-        for ds in (self.all_datasets() if datasets is None else datasets):
-            if ds.synth:
-                continue  # a pseudo-stereo source is written by its synth node
-            if not ds.root.exists():
-                raise ConfigError(f"dataset {ds.name!r}: root {ds.root} does not exist", source=str(self.path),
-                                  line=ds.line, key=f"{ds.name}.root")
+        """Reject datasets whose root does not exist, every one at once, each under its key path and line
+        (called by the commands that read the data, before anything is fingerprinted or started)."""
+        missing = [ds for ds in (self.all_datasets() if datasets is None else datasets)
+                   if not ds.synth and not ds.root.exists()]  # a pseudo-stereo source is written by its synth node
+        if not missing:
+            return
+        where = [f"{ds.key or ds.name}.root" + (f" (line {_line_of(self.lines, key_path(ds.key, 'root'))})"
+                                                if ds.key else "") + f": {ds.root}" for ds in missing]
+        if len(missing) == 1:
+            ds = missing[0]
+            raise ConfigError(f"dataset {ds.name!r}: root {ds.root} does not exist", source=str(self.path),
+                              line=_line_of(self.lines, key_path(ds.key, "root")) if ds.key else ds.line,
+                              key=f"{ds.key or ds.name}.root")
+        raise ConfigError(f"{len(missing)} dataset roots do not exist: " + "; ".join(where), source=str(self.path))
 
     @property
     def store(self) -> str:
@@ -294,6 +309,23 @@ def _fmt(path: tuple) -> str:
     return s or "(top level)"
 
 
+def key_path(key: str, *more) -> tuple:
+    """The key path tuple of a `_fmt` string (`train[2]` -> ("train", 2)), with `more` appended."""
+    out: list = []
+    for part in key.replace("[", ".[").split("."):
+        if part.startswith("["):
+            out.append(int(part[1:-1]))
+        elif part:
+            out.append(part)
+    return tuple(out) + more
+
+
+def _line_of(lines: Mapping, path: tuple) -> int | None:
+    while path not in lines and path:
+        path = path[:-1]
+    return lines.get(path)
+
+
 class _Reader:
     """Walks the loaded data with the line map, raising ConfigError with locations."""
 
@@ -301,9 +333,7 @@ class _Reader:
         self.source, self.lines, self.base_dir = source, lines, base_dir
 
     def line(self, path: tuple) -> int | None:
-        while path not in self.lines and path:
-            path = path[:-1]
-        return self.lines.get(path)
+        return _line_of(self.lines, path)
 
     def fail(self, path: tuple, message: str):
         raise ConfigError(message, source=self.source, line=self.line(path), key=_fmt(path))
@@ -369,12 +399,13 @@ class _Reader:
 
 
 _DATASET_KEYS = ("name", "label", "format", "root", "options", "metadata", "benchmark", "metric", "synth",
-                 "fingerprint")
+                 "fingerprint", "all_pixels")
 FINGERPRINT_MODES = ("stat", "content")
 
 
 def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
-    allowed = _DATASET_KEYS if benchmark else tuple(k for k in _DATASET_KEYS if k not in ("benchmark", "metric"))
+    allowed = _DATASET_KEYS if benchmark else tuple(k for k in _DATASET_KEYS
+                                                    if k not in ("benchmark", "metric", "all_pixels"))
     v = r.mapping(value, path, allowed, required=("name", "format") + (("benchmark",) if benchmark else ()))
     name = r.string(v["name"], path + ("name",))
     label = r.string(v.get("label") or name, path + ("label",))
@@ -420,9 +451,10 @@ def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
         bench = r.string(v["benchmark"], path + ("benchmark",))
         if bench not in BENCHMARKS:
             r.fail(path + ("benchmark",), f"unknown benchmark {bench!r}; known: {', '.join(BENCHMARKS)}")
-        metric = r.string(v.get("metric") or HEADLINE_METRIC[bench], path + ("metric",))
-        if metric not in METRICS:
-            r.fail(path + ("metric",), f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
+        if v.get("metric") is not None:  # default: the protocol's headline (filled in by parse_config)
+            metric = r.string(v["metric"], path + ("metric",))
+            if metric not in METRICS:
+                r.fail(path + ("metric",), f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     if root is None:
         root = r.base_dir / "data" / "pseudo" / name
     mode = r.string(v.get("fingerprint") or "stat", path + ("fingerprint",))
@@ -431,7 +463,8 @@ def _dataset(r: _Reader, value, path, *, benchmark: bool) -> DatasetConfig:
                                         f"every file's bytes, for file systems that do not keep mtimes)")
     return DatasetConfig(name=name, label=label, format=fmt, root=root, options=options, metadata=dict(metadata),
                          benchmark=bench, metric=metric, synth=dict(synth) if synth else None, fingerprint=mode,
-                         line=r.line(path))
+                         line=r.line(path), key=_fmt(path),
+                         all_pixels=r.boolean(v.get("all_pixels", False), path + ("all_pixels",)))
 
 
 _SCHEDULE_KEYS = ("iters", "batch_size", "lr", "crop", "checkpoint_every", "args", "clip")
@@ -461,7 +494,7 @@ def _clip(r: _Reader, v: dict, path, kind: str, args: dict) -> tuple[str, float 
 
 def _schedule(r: _Reader, value, path, kind: str = "") -> ScheduleConfig:
     v = r.mapping(value, path, _SCHEDULE_KEYS, required=("iters",))
-    args = dict(r.typed(v.get("args") or {}, path + ("args",), dict, "a mapping"))
+    args = _schedule_args(r, v.get("args"), path + ("args",))
     crop = v.get("crop")
     if crop is not None:
         if not (isinstance(crop, list) and len(crop) == 2 and all(isinstance(c, int) and not isinstance(c, bool)
@@ -476,6 +509,24 @@ def _schedule(r: _Reader, value, path, kind: str = "") -> ScheduleConfig:
         checkpoint_every=None if v.get("checkpoint_every") is None else
         r.integer(v["checkpoint_every"], path + ("checkpoint_every",), minimum=1),
         args=args, clip=_clip(r, v, path, kind, args))
+
+
+
+# training options the orchestrator sets itself, and those the schedule block has its own key for
+RESERVED_ARGS = {"seed": "the top-level seed", "model": "model.name", "model_args": "model.args",
+                 "init": "the pretrained model (pretrain)"}
+SCHEDULE_OWN_KEYS = ("iters", "batch_size", "lr", "crop", "checkpoint_every")
+
+
+def _schedule_args(r: _Reader, value, path) -> dict:
+    args = dict(r.typed(value or {}, path, dict, "a mapping"))
+    for key in args:
+        if key in RESERVED_ARGS:
+            r.fail(path + (key,), f"{key!r} is set by the orchestrator from {RESERVED_ARGS[key]}, not per schedule")
+        if key in SCHEDULE_OWN_KEYS:
+            r.fail(path + (key,), f"{key!r} is a key of the schedule itself: write {_fmt(path[:-1] + (key,))}, "
+                                  f"not {_fmt(path + (key,))}")
+    return args
 
 
 _MODEL_KEYS = ("name", "args", "target", "train_command", "predict_command", "decoder", "label")
@@ -549,7 +600,32 @@ def _executor(r: _Reader, value, path) -> ExecutorConfig:
         threads=None if v.get("threads") is None else r.integer(v["threads"], path + ("threads",), minimum=1),
         lease_seconds=lease, heartbeat_seconds=heartbeat,
         max_attempts=r.integer(v.get("max_attempts", 3), path + ("max_attempts",), minimum=1),
-        slurm=dict(r.typed(v.get("slurm") or {}, path + ("slurm",), dict, "a mapping")))
+        slurm=_slurm_options(r, v.get("slurm"), path + ("slurm",)))
+
+
+
+def _slurm_options(r: _Reader, value, path) -> dict:
+    """The `executor.slurm` block, checked whatever the executor kind (a typo must not wait for `--executor
+    slurm` on the cluster to show)."""
+    from orchestrator.executors.slurm import SLURM_OPTIONS, check_options
+    options = r.mapping(value, path, SLURM_OPTIONS)
+    try:
+        check_options(options)
+    except StereoError as exc:
+        key = next((k for k in options if f"executor.slurm.{k}:" in str(exc)), None)
+        r.fail(path + ((key,) if key else ()), str(exc).split(": ", 1)[-1])
+    return dict(options)
+
+
+def _headline_metrics(r: _Reader, protocol: str, benchmarks) -> tuple[DatasetConfig, ...]:
+    """Check the protocol and give each benchmark without a `metric` the protocol's headline metric (the `igev`
+    protocol's KITTI headline is its own >3 px rule, bad3)."""
+    from stereo.protocols import get_protocol
+    try:
+        rules = get_protocol(protocol)
+    except StereoError as exc:
+        r.fail(("protocol",), str(exc))
+    return tuple(b if b.metric else dataclasses.replace(b, metric=rules.headline(b.benchmark)) for b in benchmarks)
 
 
 def _unique_names(r: _Reader, pretrain: PretrainConfig, train, benchmarks) -> None:
@@ -644,6 +720,7 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
     revision = top.get("revision", 0)
     r.typed(revision, ("revision",), (int, str), "an integer or a string")
     protocol = r.string(top.get("protocol", "stereo-anything"), ("protocol",))
+    benchmarks = _headline_metrics(r, protocol, benchmarks)
     results = top.get("results")
     return ExperimentConfig(
         name=r.string(top["experiment"], ("experiment",)),
@@ -708,11 +785,17 @@ def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_
     """Read, override and validate a configuration file; relative roots are relative to the file's folder."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw_bytes = path.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"configuration file {path} not found (give --config FILE)") from None
     except OSError as exc:
         raise ConfigError(f"cannot read {path}: {exc}") from None
+    try:
+        text = raw_bytes.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw_bytes[:exc.start].count(b"\n") + 1
+        raise ConfigError(f"not UTF-8 text (byte {raw_bytes[exc.start]:#04x} at offset {exc.start}); save the file "
+                          f"as UTF-8", source=str(path), line=line) from None
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
         data = yaml.safe_load(text)
@@ -721,6 +804,8 @@ def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_
         raise ConfigError(f"not valid YAML: {exc.problem}", source=str(path), line=line) from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"not valid YAML: {exc}", source=str(path)) from None
+    if node is not None:
+        _reject_duplicate_keys(node, (), str(path))
     lines = _line_map(node) if node is not None else {}
     overrides = list(overrides)
     if overrides and isinstance(data, dict):
@@ -732,7 +817,7 @@ def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_
             data["executor"] = {}
         data["executor"]["kind"] = executor
     config = parse_config(data, source=str(path), lines=lines, base_dir=path.resolve().parent, path=path)
-    changes = {}
+    changes: dict[str, Any] = {"lines": lines}
     if results_dir is not None:
         changes["results_dir"] = Path(results_dir)
     store_url = store_url if store_url is not None else (os.environ.get(STORE_URL_ENV) or None)
@@ -740,7 +825,24 @@ def load_config(path, overrides: Iterable[str] = (), *, results_dir=None, store_
         from orchestrator.secrets import register_url
         register_url(store_url)
         changes["store_url"] = store_url
-    return dataclasses.replace(config, **changes) if changes else config
+    return dataclasses.replace(config, **changes)
+
+
+def _reject_duplicate_keys(node, path: tuple, source: str) -> None:
+    """YAML lets a later key silently replace an earlier one (`iters:` twice): refuse, naming both lines."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict = {}
+        for key_node, value_node in node.value:
+            key = key_node.value
+            if key in seen:
+                raise ConfigError(f"key {key!r} is given twice, on lines {seen[key]} and "
+                                  f"{key_node.start_mark.line + 1} (YAML would silently keep the last)",
+                                  source=source, line=key_node.start_mark.line + 1, key=_fmt(path + (key,)))
+            seen[key] = key_node.start_mark.line + 1
+            _reject_duplicate_keys(value_node, path + (key,), source)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _reject_duplicate_keys(item, path + (i,), source)
 
 
 def config_path_from_args(args) -> Path:

@@ -184,6 +184,9 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
             predictor = predictor.cuda()
     result = evaluate(predictor, dataset, spec["benchmark"], protocol=spec["protocol"], save_predictions=save)
     out = result.to_dict()
+    if spec.get("all_pixels"):  # opted in: samples without a non-occlusion mask were scored on every GT pixel
+        out["protocol"] = f"{out['protocol']}+all-pixels"
+        out["all_pixels"] = list(spec["all_pixels"])
     if save is not None:
         out["predictions"] = {im["name"]: str(save / f"{im['name']}.pfm") for im in out["images"]}
     return {"evaluation": out}

@@ -17,9 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from stereo.errors import StereoError
 
-from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, ModelConfig
+from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, ModelConfig, key_path
 
 KINDS = ("synth", "pretrain", "finetune", "mix", "segment", "evaluate")
 TRAINING_KINDS = ("pretrain", "finetune", "mix")
@@ -127,10 +126,20 @@ def dataset_fingerprint(config: ExperimentConfig, ds: DatasetConfig) -> str:
     """The dataset's file-list fingerprint, taken once per loaded configuration: a command loads its
     configuration once and fingerprints each dataset once, however many plans it builds (`mix` plans rank and
     mix); loading the configuration again (a new command) looks at the files afresh."""
+    return _scanned(config, ds)[0]
+
+
+def missing_nocc_masks(config: ExperimentConfig, ds: DatasetConfig) -> list[str]:
+    """Samples of a benchmark without their non-occlusion mask (from the same one scan as the fingerprint)."""
+    return _scanned(config, ds)[1]
+
+
+def _scanned(config: ExperimentConfig, ds: DatasetConfig) -> tuple[str, list[str]]:
     cache = config.fingerprints
     ident = dataset_identity(ds)
     if ident not in cache:
-        cache[ident] = ds.build().fingerprint(ds.fingerprint)
+        dataset = ds.build()
+        cache[ident] = (dataset.fingerprint(ds.fingerprint), dataset.missing_nocc_masks())
     return cache[ident]
 
 
@@ -207,6 +216,24 @@ class Planner:
                 ident = {"format": ds.format, "options": options, "fingerprint": dataset_fingerprint(self.config, ds)}
             self._identity[ident_key] = ident
         return self._identity[ident_key]
+
+    def unmasked(self, b: DatasetConfig) -> list[str]:
+        """Samples of benchmark `b` scored on every GT pixel because their non-occlusion mask is missing (only
+        with `all_pixels: true`; otherwise a protocol that scores non-occluded pixels refuses the benchmark)."""
+        if b.synth:
+            return []
+        from stereo.protocols import get_protocol
+        if get_protocol(self.config.protocol).rule(b.benchmark).mask != "nocc":
+            return []
+        self.identity(b)
+        missing = missing_nocc_masks(self.config, b)
+        if missing and not b.all_pixels:
+            shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+            self.config.fail(key_path(b.key), f"benchmark {b.name!r}: protocol {self.config.protocol!r} scores "
+                                              f"non-occluded pixels, but mask0nocc.png is missing for {len(missing)} "
+                                              f"of its samples ({shown}); restore the masks, or set all_pixels: true "
+                                              f"on this benchmark to score every GT pixel (its results then say so)")
+        return missing
 
     # ---------------------------------------------------------------------------------------- model nodes
     def _training(self, kind: str, name: str, datasets: Sequence[DatasetConfig], init: PlanNode | None,
@@ -288,6 +315,9 @@ class Planner:
                     "model_node": trained.key, "dataset": b.to_spec(),
                     "benchmark": b.benchmark, "metric": b.metric, "protocol": cfg.protocol,
                     "save_predictions": at is None and b.benchmark in cfg.evaluation.save_predictions, **step}
+            unmasked = self.unmasked(b)
+            if unmasked:
+                inputs["all_pixels"] = spec["all_pixels"] = unmasked
             out.append(PlanNode(key=content_key(inputs), kind="evaluate", name=f"eval:{short}{where}@{b.benchmark}",
                                 spec=spec, deps=[trained.key], role="eval", label=f"{short}{where}@{b.benchmark}",
                                 datasets=list(model.datasets),
@@ -362,33 +392,43 @@ def critical_path(plan: Plan, cost=None) -> dict[str, float]:
 
 
 def check_runnable(config: ExperimentConfig) -> None:
-    """Checks that need the `stereo` library (model name, training options, protocol), done before anything
-    starts so that a typo fails in a second with the key at fault, not after an hour of training."""
-    src = str(config.path or "configuration")
+    """Checks that need the `stereo` library (model name, training options), done before anything is
+    fingerprinted, stored or started, so that a typo fails in a second with the key and line at fault."""
     for i, model in enumerate(config.models):
         if not model.external:
             from stereo.models import list_models
             if model.target is None and model.name not in list_models():
-                where = f"models[{i}].name" if "models" in (config.raw or {}) else "model.name"
-                raise ConfigError(f"unknown model {model.name!r}; known: {', '.join(sorted(list_models()))} "
-                                  f"(or give target: package.module:callable)", source=src, key=where)
-    try:
-        import dataclasses
-        from stereo.train import TrainConfig
-        allowed = {f.name for f in dataclasses.fields(TrainConfig)}
-    except ImportError:
-        allowed = None
-    if allowed is not None:
-        for kind, sched in config.schedules.items():
-            unknown = sorted(set(sched.args) - allowed)
-            if unknown:
-                raise ConfigError(f"unknown training option(s) {', '.join(unknown)}; known: "
-                                  f"{', '.join(sorted(allowed))}", source=src, key=f"schedule.{kind}.args")
-    try:
-        from stereo.protocols import get_protocol
-    except ImportError:
-        return
-    try:
-        get_protocol(config.protocol)
-    except StereoError as exc:
-        raise ConfigError(str(exc), source=src, key="protocol") from None
+                where = ("models", i, "name") if "models" in (config.raw or {}) else ("model", "name")
+                config.fail(where, f"unknown model {model.name!r}; known: {', '.join(sorted(list_models()))} "
+                                   f"(or give target: package.module:callable)")
+    import dataclasses
+    from stereo.train import TrainConfig
+    allowed = {f.name for f in dataclasses.fields(TrainConfig)}
+    for kind, sched in config.schedules.items():
+        unknown = sorted(set(sched.args) - allowed)
+        if unknown:
+            config.fail(("schedule", kind, "args", unknown[0]),
+                        f"unknown training option(s) {', '.join(unknown)}; known: {', '.join(sorted(allowed))}")
+
+
+def check_results_writable(config: ExperimentConfig) -> None:
+    """The results folder (store, run folders) must be creatable and writable before anything starts."""
+    import os
+    folder = Path(config.results_dir).resolve()
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if existing.exists() and not existing.is_dir():
+        raise ConfigError(f"results folder {folder}: {existing} is a file, not a folder", source=str(config.path),
+                          key="results")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"results folder {folder} is not writable (no write permission on {existing}); give "
+                          f"--results DIR", source=str(config.path), key="results")
+
+
+def preflight(config: ExperimentConfig) -> None:
+    """Everything a command that runs nodes checks before it fingerprints, stores or starts anything: model and
+    training options, every missing dataset root at once, and a writable results folder."""
+    check_runnable(config)
+    config.check_roots()
+    check_results_writable(config)

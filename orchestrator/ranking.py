@@ -65,7 +65,9 @@ def benchmark_lookup(config) -> dict[str, str]:
 
 
 def measured_candidates(store, config, planner, singles: Mapping[str, object]) -> list[Candidate]:
-    """Each training dataset's single run as stored: its evaluations' headline values, or why it has none."""
+    """Each training dataset's single run as stored: its evaluations' headline values (read from their stored
+    metrics by the metric each benchmark names now), or why it has none."""
+    from orchestrator.results import headline
     from orchestrator.store import DONE, FAILED
     out = []
     for ds in config.train:
@@ -86,7 +88,7 @@ def measured_candidates(store, config, planner, singles: Mapping[str, object]) -
                 if row is not None and row.state == FAILED and error is None:
                     reason = (row.error or "").strip().splitlines()[0] if row.error else ""
                     error = f"evaluation on {e.spec['benchmark']} failed" + (f": {reason}" if reason else "")
-                metrics[e.spec["benchmark"]] = stored[e.key].value if e.key in stored else None
+                metrics[e.spec["benchmark"]] = headline(stored[e.key], e.spec["metric"]) if e.key in stored else None
         out.append(Candidate(dataset=ds.name, label=ds.label, node=node.key, metrics=metrics, error=error))
     return out
 

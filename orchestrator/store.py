@@ -28,7 +28,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 from orchestrator.secrets import mask_url, redact
 from stereo.errors import StereoError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 PENDING, RUNNING, DONE, FAILED, INTERRUPTED = "pending", "running", "done", "failed", "interrupted"
 STATES = (PENDING, RUNNING, DONE, FAILED, INTERRUPTED)
@@ -167,6 +167,8 @@ class Ranking(Base):
     source: Mapped[str] = mapped_column(String(32))     # measured | imported
     entries: Mapped[list] = mapped_column(JSON)         # [{"dataset", "label", "rank", "mean", "metrics", "node"}]
     failures: Mapped[list] = mapped_column(JSON)        # [{"dataset", "reason"}]
+    # what the ranking was made from: {"benchmarks": {id: {"metric", "protocol"}}, "finetunes": {dataset: key}}
+    basis: Mapped[dict | None] = mapped_column(JSON, nullable=True)
 
 
 class DatasetStats(Base):
@@ -310,7 +312,7 @@ class Store:
             row = s.get(Meta, "schema_version")
             version = int(row.value) if row else None
         if version is None:
-            if "nodes" in tables or not tables - {"meta"}:  # half-created by a concurrent first run: finish it
+            if tables <= set(Base.metadata.tables):  # half-created by a concurrent first run: finish it
                 self._create()
                 return
             version = 0
@@ -324,7 +326,9 @@ class Store:
 
     def _migrate(self, version: int) -> None:
         """Bring an older store up to SCHEMA_VERSION, step by step, each step in one transaction."""
-        steps: dict[int, Any] = {}  # version -> callable(session) upgrading to version + 1
+        steps: dict[int, Any] = {  # version -> callable(session) upgrading to version + 1
+            1: lambda s: s.execute(text("ALTER TABLE rankings ADD COLUMN basis JSON")),
+        }
         while version < SCHEMA_VERSION:
             step = steps.get(version)
             if step is None:
@@ -664,14 +668,17 @@ class Store:
 
     # -------------------------------------------------------------------------------------------- rankings
     @_retrying
-    def add_ranking(self, experiment_id: int, entries: list, failures: list, source: str = "measured") -> int:
+    def add_ranking(self, experiment_id: int, entries: list, failures: list, source: str = "measured",
+                    basis: dict | None = None) -> int:
+        """Store a ranking snapshot (an unchanged repeat of the latest one returns its id); `basis` records per
+        benchmark the metric and protocol it ranked by, and the fine-tune nodes it ranked."""
         with self.session() as s:
             last = s.scalars(select(Ranking).where(Ranking.experiment_id == experiment_id, Ranking.source == source)
                              .order_by(Ranking.id.desc())).first()
-            if last is not None and last.entries == entries and last.failures == failures:
+            if last is not None and last.entries == entries and last.failures == failures and last.basis == basis:
                 return last.id
             row = Ranking(experiment_id=experiment_id, created_at=time.time(), source=source, entries=entries,
-                          failures=failures)
+                          failures=failures, basis=basis)
             s.add(row)
             s.flush()
             return row.id
@@ -683,6 +690,13 @@ class Store:
                 return s.get(Ranking, ranking_id)
             return s.scalars(select(Ranking).where(Ranking.experiment_id == experiment_id, Ranking.source == source)
                              .order_by(Ranking.id.desc())).first()
+
+    @_retrying
+    def rankings(self, experiment_id: int, source: str = "measured") -> list[Ranking]:
+        """Every stored ranking of the experiment from `source`, newest first."""
+        with self.session() as s:
+            return list(s.scalars(select(Ranking).where(Ranking.experiment_id == experiment_id,
+                                                        Ranking.source == source).order_by(Ranking.id.desc())))
 
     # -------------------------------------------------------------------------------------------- dataset stats
     @_retrying

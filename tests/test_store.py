@@ -142,3 +142,23 @@ def test_concurrent_first_opens_create_one_consistent_store(tmp_path):
             p.join(30)
         assert results == ["ok"] * 4
         assert [e.name for e in Store(url).experiments()] == ["e"]
+
+
+def test_a_version_1_store_gains_the_ranking_basis(tmp_path):
+    """Stores written before rankings recorded their basis are migrated in place, keeping their rankings."""
+    path = tmp_path / "experiments.db"
+    store = Store(f"sqlite:///{path}")
+    exp = store.upsert_experiment("e", "stereo-anything", ["eth3d"], {})
+    old = store.add_ranking(exp, [{"dataset": "a", "rank": 1}], [])
+    store.close()
+    with sqlite3.connect(path) as con:
+        con.execute("alter table rankings drop column basis")
+        con.execute("update meta set value='1' where key='schema_version'")
+    store = Store(f"sqlite:///{path}")
+    assert store.ranking(exp).id == old and store.ranking(exp).basis is None
+    basis = {"benchmarks": {"eth3d": {"metric": "epe", "protocol": "igev"}}, "finetunes": {"a": "k"}}
+    new = store.add_ranking(exp, [{"dataset": "a", "rank": 1}], [], basis=basis)
+    assert new != old and store.ranking(exp).basis == basis
+    assert [r.id for r in store.rankings(exp)] == [new, old]
+    with sqlite3.connect(path) as con:
+        assert con.execute("select value from meta where key='schema_version'").fetchone()[0] == str(SCHEMA_VERSION)

@@ -24,8 +24,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def export_table(store, experiment) -> dict:
-    """The export object (see the module docstring) for one stored experiment."""
+def export_table(store, experiment, current=None) -> dict:
+    """The export object (see the module docstring) for one stored experiment; with `current`
+    (`orchestrator.results.current_results`) the measured rows are the current configuration's plan."""
     from orchestrator.plan import MODEL_ROLES
     from orchestrator.ranking import mean_of
     benchmarks = list(experiment.benchmarks)
@@ -34,8 +35,9 @@ def export_table(store, experiment) -> dict:
         values.setdefault(model_key, {})[benchmark] = value
     ranking = store.ranking(experiment.id, source="measured")
     ranks = {(e["dataset"], e.get("node")): e["rank"] for e in (ranking.entries if ranking else [])}
-    rows = []
-    for key, role, label, datasets, k, state in store.model_links(experiment.id, MODEL_ROLES):
+    rows = current.model_rows() if current is not None else []
+    roles = ("custom",) if current is not None else MODEL_ROLES
+    for key, role, label, datasets, k, state in store.model_links(experiment.id, roles):
         metrics = {b: values.get(key, {}).get(b) for b in benchmarks}
         rank = ranks.get((datasets[0], key)) if role == "single" and datasets else None
         rows.append({"name": label, "kind": role, "datasets": list(datasets), "k": k, "metrics": metrics,
@@ -88,8 +90,9 @@ def run(args) -> int:
     config = load_config_from_args(args)
     store = open_store(config, create=False)
     try:
+        from orchestrator.results import current_results_here
         experiment = stored_experiment(store, config)
-        table = export_table(store, experiment)
+        table = export_table(store, experiment, current_results_here(store, config, experiment.id, "export"))
     finally:
         store.close()
     if args.format == "json":

@@ -15,19 +15,24 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "mix", help="train the cumulative mixes MIX_1..MIX_K of the ranked datasets",
         description="Fine-tune one model per MIX_k (the k best datasets of the stored ranking, concatenated) for "
-                    "k = 1..K and evaluate each on every benchmark. Runs `rank` first when no ranking is stored. "
-                    "Exit 0: all done; 1: some node failed; 2: bad input (e.g. K larger than the number of "
-                    "ranked datasets).")
+                    "k = 1..K and evaluate each on every benchmark. The ranking used must have been made from the "
+                    "current fine-tune nodes with the configured metric and protocol per benchmark; otherwise "
+                    "`rank` runs first (what is missing is trained, the rest reused), or with --no-run the command "
+                    "refuses. Exit 0: all done; 1: some node failed, or the ranking left datasets out because "
+                    "they failed; 2: bad input (e.g. K larger than the number of ranked datasets).")
     p.add_argument("--up-to", dest="up_to", type=int, required=True, metavar="K",
                    help="largest mix size (MIX_1..MIX_K are trained)")
     p.add_argument("--use-imported-ranking", action="store_true",
                    help="rank from imported single-dataset rows (`orchestrate import`) instead of measured runs, "
                         "e.g. to replay the paper's published ranking with your own model")
+    p.add_argument("--no-run", action="store_true",
+                   help="run nothing to get a ranking: refuse (exit 2, with the reason) unless the stored ranking "
+                        "was made from the current fine-tunes with the configured metrics and protocol")
     add_run_arguments(p)
     p.set_defaults(func=run)
 
 
-def resolve_ranking(config, store, experiment_id: int, args) -> tuple[int, dict]:
+def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """(exit code of any rank run, ranking {"ranking_id", "entries", "failures"}) the mixes are built from."""
     from orchestrator.ranking import imported_candidates, rank
     benchmarks = [b.benchmark for b in config.benchmarks]
@@ -38,15 +43,24 @@ def resolve_ranking(config, store, experiment_id: int, args) -> tuple[int, dict]
                               "on every benchmark for the configured training datasets (see `orchestrate import`)")
         ranking_id = store.add_ranking(experiment_id, entries, failures, source="imported")
         return 0, {"ranking_id": ranking_id, "entries": entries, "failures": failures}
-    stored = store.ranking(experiment_id, source="measured")
-    if stored is not None and stored.entries and not (args.retry_failed and stored.failures):
+    from orchestrator.results import current_results
+    current = current_results(store, config, experiment_id, planned=planned)
+    stored, reason = current.ranking, current.ranking_problem
+    if stored is not None and not stored.entries:
+        reason = "the stored ranking ranks no dataset"
+    elif stored is not None and args.retry_failed and stored.failures:
+        reason = "--retry-failed: the stored ranking left datasets out"
+    elif stored is not None:
         return 0, {"ranking_id": stored.id, "entries": stored.entries, "failures": stored.failures}
+    if getattr(args, "no_run", False):
+        raise StereoError(f"mix --no-run: the stored ranking cannot be used: {reason}; run `orchestrate rank` (or "
+                          f"mix without --no-run)")
     if not args.quiet:
-        print("mix: no ranking stored yet; running `rank` first", file=sys.stderr)
-    return run_rank(config, store, experiment_id, args)
+        print(f"mix: running `rank` first: {reason}", file=sys.stderr)
+    return run_rank(config, store, experiment_id, args, planned)
 
 
-def run_mix(config, store, experiment_id: int, args) -> tuple[int, dict]:
+def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """MIX_1..MIX_K of every configured model, all from the one stored ranking (the ranking model's)."""
     from orchestrator.plan import Plan, model_planners
     from orchestrator.ranking import mean_of
@@ -54,12 +68,18 @@ def run_mix(config, store, experiment_id: int, args) -> tuple[int, dict]:
     if args.up_to > len(config.train):
         raise StereoError(f"--up-to {args.up_to} is larger than the number of training datasets "
                           f"({len(config.train)})")
-    rank_code, ranking = resolve_ranking(config, store, experiment_id, args)
+    rank_code, ranking = resolve_ranking(config, store, experiment_id, args, planned)
     order = [e["dataset"] for e in ranking["entries"]]
     if args.up_to > len(order):
         failed = ", ".join(f"{f['dataset']} ({f['reason']})" for f in ranking["failures"]) or "none"
         raise StereoError(f"--up-to {args.up_to} is larger than the number of ranked datasets ({len(order)}); "
                           f"not ranked: {failed}")
+    if ranking["failures"]:  # the mixes are built without them: say so, and do not call it a success
+        rank_code = max(rank_code, 1)
+        if not args.quiet:
+            for f in ranking["failures"]:
+                print(f"mix: {f['dataset']} is not in the ranking {ranking['ranking_id']}: {f['reason']}",
+                      file=sys.stderr)
     plan, planned = Plan(), []
     planners = model_planners(config)
     for planner in planners:
@@ -73,11 +93,11 @@ def run_mix(config, store, experiment_id: int, args) -> tuple[int, dict]:
     benchmarks = [b.benchmark for b in config.benchmarks]
     rows = []
     for model, node in planned:
-        metrics = model_metrics(store, node.key)
+        metrics = model_metrics(store, node.key, config)
         rows.append({"model": model, "k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics,
                      "mean": mean_of(metrics, benchmarks)})
     return max(rank_code, report.exit_code), {"ranking_id": ranking["ranking_id"], "ranking": ranking["entries"],
-                                              "ranking_model": config.model.display,
+                                              "failures": ranking["failures"], "ranking_model": config.model.display,
                                               "baselines": baselines(config, store, planners[0]), "mixes": rows}
 
 
@@ -88,12 +108,14 @@ def run(args) -> int:
     if args.up_to > len(config.train) or args.up_to < 1:
         raise StereoError(f"--up-to must be between 1 and the number of training datasets ({len(config.train)}), "
                           f"got {args.up_to}")
-    if not args.use_imported_ranking:
-        plan_rank(config)  # validates the configuration and the data before anything is started
+    if args.use_imported_ranking:
+        from orchestrator.plan import preflight
+        preflight(config)
+    planned = None if args.use_imported_ranking else plan_rank(config)  # checks the data before anything starts
     store = open_store(config)
     try:
         experiment_id = register_experiment(store, config)
-        code, outcome = run_mix(config, store, experiment_id, args)
+        code, outcome = run_mix(config, store, experiment_id, args, planned)
     finally:
         store.close()
     if args.json:

@@ -42,9 +42,12 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def model_metrics(store, model_key: str) -> dict[str, float | None]:
-    """{benchmark: headline value} of a model node's stored evaluations."""
-    return {e.benchmark: e.value for e in store.evaluations(model_keys=[model_key])}
+def model_metrics(store, model_key: str, config) -> dict[str, float | None]:
+    """{benchmark: headline value by the configured metric} of a model node's stored evaluations."""
+    from orchestrator.results import headline
+    metric = {b.benchmark: b.metric for b in config.benchmarks}
+    return {e.benchmark: headline(e, metric.get(e.benchmark, e.metric))
+            for e in store.evaluations(model_keys=[model_key])}
 
 
 def plan_rank(config, fractions=()):
@@ -53,7 +56,8 @@ def plan_rank(config, fractions=()):
     every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
     `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
     rungs; a paused run's stored segments)."""
-    from orchestrator.plan import model_planners
+    from orchestrator.plan import model_planners, preflight
+    preflight(config)
     planner, *others = model_planners(config)
     planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
     plan, base, singles = planner.rank_plan()
@@ -67,7 +71,7 @@ def baselines(config, store, planner) -> list[dict]:
     out = []
     for model in config.models:
         node = planner.for_model(model).pretrain()
-        out.append({"model": model.display, "node": node.key, "metrics": model_metrics(store, node.key)})
+        out.append({"model": model.display, "node": node.key, "metrics": model_metrics(store, node.key, config)})
     return out
 
 
@@ -80,14 +84,18 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
                                            seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
                                            display=not args.quiet)
-        planner, base = planned[0], planned[2]
+        planner, base, singles = planned[0], planned[2], planned[3]
     else:
         code, outcome = _run_full(config, store, experiment_id, args, planned)
-        planner, base = outcome.pop("planner"), outcome.pop("base")
-    ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured")
+        planner, base, singles = outcome.pop("planner"), outcome.pop("base"), outcome.pop("singles")
+    from orchestrator.results import ranking_basis
+    outcome["basis"] = ranking_basis(planner, singles)
+    ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
+                                   basis=outcome["basis"])
     if outcome["budget"]["strategy"] != "full":  # kept apart too: the report's budget table after a full run
-        store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source=outcome["budget"]["strategy"])
-    baseline = model_metrics(store, base.key)
+        store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source=outcome["budget"]["strategy"],
+                          basis=outcome["basis"])
+    baseline = model_metrics(store, base.key, config)
     return code, {"ranking_id": ranking_id, **outcome, "ranking_model": config.model.display,
                   "baseline": {"node": base.key, "metrics": baseline},
                   "baselines": baselines(config, store, planner)}
@@ -112,7 +120,7 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     sched = config.schedule("finetune")
     figures = budget_figures("full", {ds.name: sched.iters for ds in config.train}, sched.iters, sched.batch_size)
     return report.exit_code, {"entries": entries, "failures": failures, "budget": figures, "base": base,
-                              "planner": planner}
+                              "planner": planner, "singles": singles}
 
 
 def print_ranking(config, outcome: dict, stream=None) -> None:

@@ -67,6 +67,13 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _current(args, store, experiment: str):
+    """The configuration's current results (`orchestrator.results.current_results_here`)."""
+    from orchestrator.config import load_config_from_args
+    from orchestrator.results import current_results_here
+    return current_results_here(store, load_config_from_args(args), store.experiment(experiment).id, "report")
+
+
 def run(args) -> int:
     from orchestrator.report.load import load_report_data
     from orchestrator.report.render import FORMATS, ReportError, write_report
@@ -79,8 +86,9 @@ def run(args) -> int:
     try:
         benchmarks = [b.strip() for b in args.benchmarks.split(",") if b.strip()] if args.benchmarks else None
         experiment = args.experiment or (configured if configured and store.experiment(configured) else None)
+        current = _current(args, store, experiment) if experiment and experiment == configured else None
         data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=args.ci,
-                                predictions=not args.no_figures)
+                                predictions=not args.no_figures, current=current)
     finally:
         store.close()
     out = Path(args.out) if args.out else results / "reports"

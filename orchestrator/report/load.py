@@ -73,6 +73,36 @@ def _rows(store, exp, benchmarks: list[str], roles=ROW_ROLES) -> tuple[list[Resu
     return rows, evaluations
 
 
+def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[ResultRow], dict]:
+    """The rows of the current configuration's plan (`orchestrator.results.current_results`), with the stored
+    ranking's ranks, plus the experiment's custom runs; and {evaluation id: (row, evaluation)}."""
+    model = current.config.model.to_spec().get("name")
+    rows, evaluations = [], {}
+    planned = {current.baseline.key: current.baseline, **{n.key: n for n in current.singles.values()},
+               **{m.key: m for m in current.mixes}}
+    for r in current.model_rows():
+        row = ResultRow(name=r["name"], kind=r["kind"], datasets=r["datasets"], k=r["k"], node=r["node"],
+                        metrics={b: v for b, v in r["metrics"].items() if b in benchmarks and v is not None},
+                        rank=r["rank"], model=model)
+        rows.append(row)
+        evaluations.update({ev.id: (row, ev) for b, ev in current.model_evaluations(planned[r["node"]]).items()
+                            if b in benchmarks})
+    custom, custom_evals = _rows(store, exp, benchmarks, roles=("custom",))
+    return rows + custom, {**evaluations, **custom_evals}
+
+
+def describe_ranking(ranking) -> str | None:
+    """How a report names a stored ranking: id, source, time and what it ranked by."""
+    if ranking is None:
+        return None
+    import time as _time
+    when = _time.strftime("%Y-%m-%d %H:%M UTC", _time.gmtime(ranking.created_at))
+    basis = (ranking.basis or {}).get("benchmarks") or {}
+    by = ", ".join(f"{b}: {v['metric']}" for b, v in basis.items())
+    protocols = sorted({v["protocol"] for v in basis.values()})
+    return f"#{ranking.id} ({ranking.source}, {when}" + (f"; {by}; protocol {', '.join(protocols)}" if by else "") + ")"
+
+
 def _imported(store) -> list[ResultRow]:
     return [ResultRow(name=r.name, kind=r.kind, datasets=list(r.datasets or []), metrics=dict(r.metrics or {}),
                       k=len(r.datasets or []) if r.kind == "mix" else None, imported=True, source=r.source or None)
@@ -99,7 +129,7 @@ def image_values(store, metric_of: dict[int, str]) -> dict[int, dict[str, float]
 def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single")) -> None:
     """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark."""
     wanted = {i: (row, ev) for i, (row, ev) in evaluations.items() if row.kind in roles}
-    values = image_values(store, {i: ev.metric for i, (_, ev) in wanted.items()})
+    values = image_values(store, {i: data.metrics.get(ev.benchmark) or ev.metric for i, (_, ev) in wanted.items()})
     for b in data.benchmarks:
         names = sorted({n for i, (_, ev) in wanted.items() if ev.benchmark == b for n in values[i]})
         if not names:
@@ -162,11 +192,13 @@ def _left_images(data: ReportData, specs: dict[str, Any]) -> None:
 
 
 def load_report_data(store, experiment: str | None = None, *, benchmarks: list[str] | None = None,
-                     per_image: bool = False, predictions: bool = True) -> ReportData:
+                     per_image: bool = False, predictions: bool = True, current=None) -> ReportData:
     """The report of `experiment` (default: the most recently updated one) from `store` (an open `Store`).
 
-    `benchmarks` restricts and orders the columns (default: the experiment's). Raises `ReportError` when the
-    store holds no such experiment."""
+    `benchmarks` restricts and orders the columns (default: the experiment's). With `current` (the
+    configuration's `orchestrator.results.current_results`, for the same experiment) the measured rows are the
+    current plan's, valued by the configured metrics, ranked by the stored ranking; without it, every node the
+    experiment links. Raises `ReportError` when the store holds no such experiment."""
     exp = store.experiment(experiment)
     if exp is None:
         known = ", ".join(e.name for e in store.experiments()) or "none"
@@ -180,7 +212,11 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
             raise ReportError(f"experiment {exp.name!r} has no benchmark {', '.join(unknown)} "
                               f"(configured: {', '.join(bench)})")
         bench = list(benchmarks)
-    rows, evaluations = _rows(store, exp, bench)
+    if current is not None and current.config.name == exp.name:
+        rows, evaluations = _current_rows(store, exp, current, bench)
+    else:
+        current = None
+        rows, evaluations = _rows(store, exp, bench)
     datasets = config_datasets(config)
     stats = store.dataset_stats(exp.id)
     for info in datasets:
@@ -190,6 +226,10 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     data = ReportData(experiment=exp.name, protocol=exp.protocol, benchmarks=bench,
                       rows=rows + _imported(store), datasets=datasets,
                       baseline_label=str((config.get("pretrain") or {}).get("label") or "SF"))
+    if current is not None:
+        data.ranking = describe_ranking(current.ranking)
+        data.mix_ranking = describe_ranking(current.mix_ranking) if current.mixes else None
+        data.metrics = {b.benchmark: b.metric for b in current.config.benchmarks}
     for other in store.experiments():
         if other.id == exp.id:
             data.model_runs += [r for r in rows if r.kind in ("baseline", "mix")]

@@ -36,6 +36,7 @@ class ResultRow:
     source: str | None = None
     node: str | None = None
     model: str | None = None
+    rank: int | None = None            # the stored ranking's rank (single runs of the current plan)
     per_image: dict[str, np.ndarray] = field(default_factory=dict)
 
     def value(self, benchmark: str) -> float | None:
@@ -117,6 +118,9 @@ class ReportData:
     left_images: dict[tuple[str, str], Path] = field(default_factory=dict)
     curves: list = field(default_factory=list)       # orchestrator.report.curves.Curve, final-ranking order
     budget: dict | None = None                       # the latest halving ranking (orchestrator.report.budget_table)
+    ranking: str | None = None         # which stored ranking the single table's ranks are ("#3, measured, ...")
+    mix_ranking: str | None = None     # which ranking snapshot the mixes were built from
+    metrics: dict[str, str] = field(default_factory=dict)   # benchmark -> headline metric name shown
 
     def label(self, benchmark: str) -> str:
         return BENCHMARK_LABELS.get(benchmark, benchmark)

@@ -22,7 +22,13 @@ class RankedRow:
 
 
 def rank_rows(rows: list[ResultRow], benchmarks: list[str]) -> list[RankedRow]:
-    """Rows by mean ascending (ties by name); rows without a complete mean come last, unranked."""
+    """Rows by mean ascending (ties by name); rows without a complete mean come last, unranked. When rows carry
+    the stored ranking's ranks (`ResultRow.rank`), those are the ranks and the order; the others follow unranked."""
+    if any(r.rank is not None for r in rows):
+        stored = sorted((r for r in rows if r.rank is not None), key=lambda r: r.rank)
+        rest = sorted((r for r in rows if r.rank is None), key=lambda r: r.name)
+        return [RankedRow(r, r.mean(benchmarks), r.rank) for r in stored] + \
+            [RankedRow(r, r.mean(benchmarks), None) for r in rest]
     scored = [RankedRow(r, r.mean(benchmarks), None) for r in rows]
     complete = sorted((s for s in scored if s.mean is not None), key=lambda s: (s.mean, s.row.name))
     for i, s in enumerate(complete):
@@ -108,6 +114,8 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
     if base_values is not None and body:
         table.color_reference = data.baseline_label
     table.notes.append("Bold: best, underlined: second best per column (baseline excluded).")
+    if data.ranking:
+        table.notes.append(f"Ranks of ranking snapshot {data.ranking}.")
     table.notes += _imported_note(singles + ([baseline] if baseline else []))
     if confidence is not None:
         table.notes.append(f"Mean [95 % bootstrap interval, {confidence.n_boot} resamples of the images]; "
@@ -141,6 +149,8 @@ def mix_table(data: ReportData) -> Table | None:
         name = f"MIX {k}" + (f" ({r.model})" if len(models) > 1 and not r.imported else "")
         table.rows.append(Row([_name(name, r), *ticks, *_metric_cells(r, bench)]))
     _style_columns(table.rows, 1 + len(order), len(bench) + 1, second=False)
+    if data.mix_ranking:
+        table.notes.append(f"Mixes built from ranking snapshot {data.mix_ranking}.")
     table.notes += _imported_note(mixes)
     return table
 

@@ -92,6 +92,8 @@ class Family(ABC):
 
     id: str = ""
     description: str = ""
+    #: the per-sample file marking non-occluded pixels (SampleFiles.extra["mask"]), for families that have one
+    nocc_mask: str | None = None
 
     @abstractmethod
     def discover(self, root: Path, options: DatasetOptions) -> list[SampleFiles]:
@@ -201,6 +203,13 @@ class StereoDataset:
     def with_transform(self, transform: Transform | None, seed: int = 0) -> "StereoDataset":
         """A view of the same files with another transform (no rediscovery)."""
         return StereoDataset(self.family, self.root, self.files, self.options, self.name, transform, seed)
+
+    def missing_nocc_masks(self) -> list[str]:
+        """Names of the samples whose non-occlusion mask (`family.nocc_mask`) is missing: their `nocc` would
+        silently equal `valid` (every GT pixel scored)."""
+        if not self.family.nocc_mask:
+            return []
+        return [f.name for f in self.files if not f.extra.get("mask")]
 
     def fingerprint(self, mode: str = "stat") -> str:
         """Hash of the file list: every file's path relative to root, size and modification time (ns), so an edit

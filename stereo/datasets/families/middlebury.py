@@ -36,6 +36,7 @@ def scene_files(folder: Path, name: str, right: str = "im1.png", gt: Path | None
 @register_family
 class MiddEval3(NativeFamily):
     id = "middlebury"
+    nocc_mask = "mask0nocc.png"
     description = "Middlebury MiddEval3 training{Q,H,F} (--resolution; disp0GT.pfm, mask0nocc 255 = non-occluded), 15 scenes"
 
     def find_samples(self, root: Path, options: DatasetOptions):

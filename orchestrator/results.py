@@ -1,0 +1,183 @@
+"""The results that belong to the current configuration: one function, `current_results`, read by `rank`, `mix`,
+`export` and `report`, so that all four show the same numbers.
+
+Why one function: the store keeps every result ever computed (older schedules, other metrics, removed
+datasets); a command must show only those whose node keys the current configuration plans. Headline values
+are read from each evaluation's stored metrics by the metric the configuration names now, so changing a
+benchmark's `metric` re-ranks without evaluating again. The ranking that counts is the latest stored one made
+from the current fine-tune nodes with the current metric and protocol per benchmark (`ranking_problem` says
+why the latest one is not); the mixes are those planned from the ranking snapshot the mix runs were built from.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from orchestrator.config import ConfigError, ExperimentConfig
+from orchestrator.plan import Plan, Planner, PlanNode
+from orchestrator.ranking import Candidate, mean_of
+
+
+def scored_protocol(planner: Planner, benchmark) -> str:
+    """The protocol a benchmark's results are scored by; `+all-pixels` where its non-occlusion masks are missing
+    and the configuration opted in to scoring every GT pixel."""
+    return planner.config.protocol + ("+all-pixels" if planner.unmasked(benchmark) else "")
+
+
+def ranking_basis(planner: Planner, singles: dict[str, PlanNode]) -> dict:
+    """What a ranking is made from: per benchmark the metric and protocol, and the fine-tune node per dataset."""
+    return {"benchmarks": {b.benchmark: {"metric": b.metric, "protocol": scored_protocol(planner, b)}
+                           for b in planner.config.benchmarks},
+            "finetunes": {name: node.key for name, node in singles.items()}}
+
+
+def basis_problem(stored: dict | None, wanted: dict) -> str | None:
+    """Why a stored ranking's basis is not the current one (None: it is)."""
+    if not stored:
+        return "the stored ranking does not record what it was made from (made by an older version)"
+    problems = []
+    for b, now in wanted["benchmarks"].items():
+        then = (stored.get("benchmarks") or {}).get(b)
+        if then is None:
+            problems.append(f"{b} was not ranked")
+        elif then != now:
+            problems.append(f"{b} was ranked by {then['metric']} ({then['protocol']}), configured now: "
+                            f"{now['metric']} ({now['protocol']})")
+    then_ft = stored.get("finetunes") or {}
+    changed = sorted(d for d in set(then_ft) | set(wanted["finetunes"]) if then_ft.get(d) != wanted["finetunes"].get(d))
+    if changed:
+        problems.append(f"the fine-tunes of {', '.join(changed)} are not the current configuration's")
+    return "; ".join(problems) or None
+
+
+def headline(evaluation, metric: str) -> float | None:
+    """An evaluation's value of `metric`, read from its stored metrics (the recorded headline as a fallback)."""
+    value = (evaluation.metrics or {}).get(metric)
+    if value is None and metric == evaluation.metric:
+        value = evaluation.value
+    return value
+
+
+@dataclass
+class CurrentResults:
+    """The current plan's nodes and what the store holds for them (see the module docstring)."""
+
+    store: Any
+    config: ExperimentConfig
+    planner: Planner
+    plan: Plan
+    baseline: PlanNode
+    singles: dict[str, PlanNode]
+    nodes: dict[str, Any]                                  # stored Node rows of the planned keys
+    evaluations: dict[str, Any]                            # evaluation node key -> stored Evaluation (done)
+    ranking: Any = None                                    # newest stored Ranking made from the current basis
+    ranking_problem: str | None = None                     # why the newest stored ranking does not count
+    mix_ranking: Any = None                                # the ranking snapshot the mixes were built from
+    mixes: list[PlanNode] = field(default_factory=list)   # MIX_k of mix_ranking that are in the store
+
+    @property
+    def benchmarks(self) -> list[str]:
+        return [b.benchmark for b in self.config.benchmarks]
+
+    def basis(self) -> dict:
+        return ranking_basis(self.planner, self.singles)
+
+    def model_evaluations(self, model: PlanNode) -> dict[str, Any]:
+        """{benchmark: stored Evaluation} of a model node's current evaluations."""
+        out = {}
+        for ev in self.planner.evaluations(model):
+            stored = self.evaluations.get(ev.key)
+            if stored is not None:
+                out[ev.spec["benchmark"]] = stored
+        return out
+
+    def metrics(self, model: PlanNode) -> dict[str, float | None]:
+        """{benchmark: headline value by the configured metric} of a model node (None where missing)."""
+        evs = self.model_evaluations(model)
+        return {b.benchmark: (headline(evs[b.benchmark], b.metric) if b.benchmark in evs else None)
+                for b in self.config.benchmarks}
+
+    def candidates(self) -> list[Candidate]:
+        """Each training dataset's single run: its headline values, or why it has none."""
+        from orchestrator.ranking import measured_candidates
+        return measured_candidates(self.store, self.config, self.planner, self.singles)
+
+    def model_rows(self) -> list[dict]:
+        """Baseline, single runs (with the current ranking's ranks) and mixes, as plain rows:
+        {"name", "kind", "datasets", "k", "metrics", "mean", "rank", "node", "state"}."""
+        ranks = {(e["dataset"], e.get("node")): e["rank"] for e in (self.ranking.entries if self.ranking else [])}
+        rows = [self._row(self.baseline, self.config.pretrain.label, "baseline", None)]
+        for ds in self.config.train:
+            node = self.singles[ds.name]
+            rows.append(self._row(node, ds.name, "single", ranks.get((ds.name, node.key))))
+        rows += [self._row(m, m.label, "mix", None) for m in self.mixes]
+        return rows
+
+    def _row(self, node: PlanNode, name: str, kind: str, rank: int | None) -> dict:
+        metrics = self.metrics(node)
+        row = self.nodes.get(node.key)
+        return {"name": name, "kind": kind, "datasets": list(node.datasets), "k": node.k, "metrics": metrics,
+                "mean": mean_of(metrics, self.benchmarks), "rank": rank, "node": node.key,
+                "state": row.state if row is not None else "not run"}
+
+
+def _mix_ranking(store, experiment_id: int, current_ranking):
+    """The ranking snapshot the experiment's mixes were built from (the latest mix run's), else the current."""
+    ids = [link.ranking_id for link in store.links(experiment_id) if link.role == "mix" and link.ranking_id]
+    if ids:
+        found = store.ranking(experiment_id, ranking_id=max(ids))
+        if found is not None:
+            return found
+    return current_ranking
+
+
+def current_results(store, config: ExperimentConfig, experiment_id: int, *, planner: Planner | None = None,
+                    planned=None) -> CurrentResults:
+    """The results of the current configuration's plan (rank plan, and the mixes of the ranking they came from).
+
+    `planned` is a (planner, plan, baseline, singles) tuple already made (`orchestrator.cli.rank.plan_rank`)."""
+    if planned is None:
+        planner = planner or Planner(config)
+        plan, base, singles = planner.rank_plan()
+    else:
+        planner, plan, base, singles = planned
+    basis = ranking_basis(planner, singles)
+    stored = store.rankings(experiment_id, source="measured")
+    problem = basis_problem(stored[0].basis, basis) if stored else "no ranking is stored yet"
+    # the newest ranking made from the current basis (an older configuration's later ranking does not count)
+    ranking = next((r for r in stored if basis_problem(r.basis, basis) is None), None)
+    mix_ranking = _mix_ranking(store, experiment_id, ranking)
+    mixes: list[PlanNode] = []
+    keys = set(plan.nodes)
+    if mix_ranking is not None:
+        order = []
+        for entry in mix_ranking.entries:  # a dataset no longer configured ends the order (MIX_k lost its meaning)
+            if entry["dataset"] not in {d.name for d in config.train}:
+                break
+            order.append(entry["dataset"])
+        if order:
+            try:
+                mix_plan, mixes = planner.mix_plan(order, len(order), mix_ranking.id)
+            except ConfigError:
+                mix_plan, mixes = Plan(), []
+            keys |= set(mix_plan.nodes)
+    nodes = {n.key: n for n in store.nodes(keys)}
+    mixes = [m for m in mixes if m.key in nodes]
+    model_keys = [base.key, *(n.key for n in singles.values()), *(m.key for m in mixes)]
+    evaluations = {e.node_key: e for e in store.evaluations(model_keys=model_keys) if e.node_key in keys}
+    return CurrentResults(store=store, config=config, planner=planner, plan=plan, baseline=base, singles=singles, nodes=nodes,
+                          evaluations=evaluations, ranking=ranking, ranking_problem=problem,
+                          mix_ranking=mix_ranking, mixes=mixes)
+
+
+def current_results_here(store, config: ExperimentConfig, experiment_id: int, command: str) -> CurrentResults | None:
+    """`current_results`, or None with a warning on stderr when the configuration's data cannot be read on this
+    machine (a report or export from the store alone then shows every result the experiment links)."""
+    import sys
+    from stereo.errors import StereoError
+    try:
+        return current_results(store, config, experiment_id)
+    except StereoError as exc:
+        print(f"orchestrate {command}: warning: cannot plan the configuration here ({exc}); showing every result "
+              f"stored for {config.name!r}", file=sys.stderr)
+        return None
