@@ -24,11 +24,17 @@ def scored_protocol(planner: Planner, benchmark) -> str:
     return planner.config.protocol + ("+all-pixels" if planner.unmasked(benchmark) else "")
 
 
-def ranking_basis(planner: Planner, singles: dict[str, PlanNode]) -> dict:
-    """What a ranking is made from: per benchmark the metric and protocol, and the fine-tune node per dataset."""
+def ranking_basis(planner: Planner, finetunes: dict[str, str]) -> dict:
+    """What a ranking is made from: per benchmark the metric and protocol, and per dataset the key of the trained
+    node it ranked (the fine-tune; a segment of it where `rank --budget halving` stopped the dataset early)."""
     return {"benchmarks": {b.benchmark: {"metric": b.metric, "protocol": scored_protocol(planner, b)}
                            for b in planner.config.benchmarks},
-            "finetunes": {name: node.key for name, node in singles.items()}}
+            "finetunes": dict(finetunes)}
+
+
+def ranked_nodes(entries: list[dict], failures: list[dict]) -> dict[str, str]:
+    """{dataset: node key} of what a ranking ranked (or failed to)."""
+    return {e["dataset"]: e.get("node") for e in [*entries, *failures]}
 
 
 def basis_problem(stored: dict | None, wanted: dict) -> str | None:
@@ -74,13 +80,15 @@ class CurrentResults:
     ranking_problem: str | None = None                     # why the newest stored ranking does not count
     mix_ranking: Any = None                                # the ranking snapshot the mixes were built from
     mixes: list[PlanNode] = field(default_factory=list)   # MIX_k of mix_ranking that are in the store
+    # the other configured models' baselines and mixes (several models: the strategy table's rows)
+    other_models: list[tuple[PlanNode, list[PlanNode]]] = field(default_factory=list)
 
     @property
     def benchmarks(self) -> list[str]:
         return [b.benchmark for b in self.config.benchmarks]
 
     def basis(self) -> dict:
-        return ranking_basis(self.planner, self.singles)
+        return ranking_basis(self.planner, {name: node.key for name, node in self.singles.items()})
 
     def model_evaluations(self, model: PlanNode) -> dict[str, Any]:
         """{benchmark: stored Evaluation} of a model node's current evaluations."""
@@ -111,7 +119,16 @@ class CurrentResults:
             node = self.singles[ds.name]
             rows.append(self._row(node, ds.name, "single", ranks.get((ds.name, node.key))))
         rows += [self._row(m, m.label, "mix", None) for m in self.mixes]
+        for base, mixes in self.other_models:
+            rows += [self._row(base, base.label, "baseline", None), *(self._row(m, m.label, "mix", None)
+                                                                         for m in mixes)]
         return rows
+
+    def model_nodes(self) -> dict[str, PlanNode]:
+        """Every model node of `model_rows`, by key."""
+        nodes = [self.baseline, *self.singles.values(), *self.mixes]
+        nodes += [n for base, mixes in self.other_models for n in (base, *mixes)]
+        return {n.key: n for n in nodes}
 
     def _row(self, node: PlanNode, name: str, kind: str, rank: int | None) -> dict:
         metrics = self.metrics(node)
@@ -141,33 +158,44 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
         plan, base, singles = planner.rank_plan()
     else:
         planner, plan, base, singles = planned
-    basis = ranking_basis(planner, singles)
+    others = [planner.for_model(m) for m in config.models[1:]]
+    basis = ranking_basis(planner, {name: node.key for name, node in singles.items()})
     stored = store.rankings(experiment_id, source="measured")
     problem = basis_problem(stored[0].basis, basis) if stored else "no ranking is stored yet"
     # the newest ranking made from the current basis (an older configuration's later ranking does not count)
     ranking = next((r for r in stored if basis_problem(r.basis, basis) is None), None)
     mix_ranking = _mix_ranking(store, experiment_id, ranking)
     mixes: list[PlanNode] = []
-    keys = set(plan.nodes)
+    other_models = [(p.pretrain(), []) for p in others]
+    keys = set(plan.nodes) | {b.key for b, _ in other_models}
+    keys |= {e.key for b, _ in other_models for e in planner.evaluations(b)}
     if mix_ranking is not None:
         order = []
         for entry in mix_ranking.entries:  # a dataset no longer configured ends the order (MIX_k lost its meaning)
             if entry["dataset"] not in {d.name for d in config.train}:
                 break
             order.append(entry["dataset"])
-        if order:
+        for p, other in [(planner, None), *zip(others, other_models)]:
+            if not order:
+                break
             try:
-                mix_plan, mixes = planner.mix_plan(order, len(order), mix_ranking.id)
+                mix_plan, planned_mixes = p.mix_plan(order, len(order), mix_ranking.id)
             except ConfigError:
-                mix_plan, mixes = Plan(), []
+                continue
             keys |= set(mix_plan.nodes)
+            if other is None:
+                mixes = planned_mixes
+            else:
+                other[1].extend(planned_mixes)
     nodes = {n.key: n for n in store.nodes(keys)}
     mixes = [m for m in mixes if m.key in nodes]
+    other_models = [(b, [m for m in ms if m.key in nodes]) for b, ms in other_models]
     model_keys = [base.key, *(n.key for n in singles.values()), *(m.key for m in mixes)]
+    model_keys += [n.key for b, ms in other_models for n in (b, *ms)]
     evaluations = {e.node_key: e for e in store.evaluations(model_keys=model_keys) if e.node_key in keys}
     return CurrentResults(store=store, config=config, planner=planner, plan=plan, baseline=base, singles=singles, nodes=nodes,
                           evaluations=evaluations, ranking=ranking, ranking_problem=problem,
-                          mix_ranking=mix_ranking, mixes=mixes)
+                          mix_ranking=mix_ranking, mixes=mixes, other_models=other_models)
 
 
 def current_results_here(store, config: ExperimentConfig, experiment_id: int, command: str) -> CurrentResults | None:

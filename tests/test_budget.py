@@ -114,7 +114,9 @@ def test_halving_rule_on_a_hand_made_store_stops_exactly_the_confidently_worse(t
         "E": {b: d + 6.0 for b, d in difficulty.items()},            # far behind: stopped
     }
     store = _hand_made_store(tmp_path, errors)
-    cfg = load_config(tiny_experiment(tmp_path, train=tuple("abcde"), benchmarks=BENCH))
+    # the hand-made evaluations hold EPE only: the configuration names it as the headline metric
+    cfg = load_config(tiny_experiment(tmp_path, train=tuple("abcde"), benchmarks=BENCH),
+                      [f"benchmarks.{name}.metric=epe" for name, _ in BENCH])
     datasets = {ds.name.upper(): ds for ds in cfg.train}
     standings = [read_standing(store, cfg, datasets[n], f"seg-{n}", 10, 30) for n in errors]
     assert all(s.error is None for s in standings)

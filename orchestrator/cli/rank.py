@@ -84,12 +84,12 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
                                            seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
                                            display=not args.quiet)
-        planner, base, singles = planned[0], planned[2], planned[3]
+        planner, base = planned[0], planned[2]
     else:
         code, outcome = _run_full(config, store, experiment_id, args, planned)
-        planner, base, singles = outcome.pop("planner"), outcome.pop("base"), outcome.pop("singles")
-    from orchestrator.results import ranking_basis
-    outcome["basis"] = ranking_basis(planner, singles)
+        planner, base = outcome.pop("planner"), outcome.pop("base")
+    from orchestrator.results import ranked_nodes, ranking_basis
+    outcome["basis"] = ranking_basis(planner, ranked_nodes(outcome["entries"], outcome["failures"]))
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
                                    basis=outcome["basis"])
     if outcome["budget"]["strategy"] != "full":  # kept apart too: the report's budget table after a full run
@@ -120,7 +120,7 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     sched = config.schedule("finetune")
     figures = budget_figures("full", {ds.name: sched.iters for ds in config.train}, sched.iters, sched.batch_size)
     return report.exit_code, {"entries": entries, "failures": failures, "budget": figures, "base": base,
-                              "planner": planner, "singles": singles}
+                              "planner": planner}
 
 
 def print_ranking(config, outcome: dict, stream=None) -> None:

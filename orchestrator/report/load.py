@@ -76,14 +76,12 @@ def _rows(store, exp, benchmarks: list[str], roles=ROW_ROLES) -> tuple[list[Resu
 def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[ResultRow], dict]:
     """The rows of the current configuration's plan (`orchestrator.results.current_results`), with the stored
     ranking's ranks, plus the experiment's custom runs; and {evaluation id: (row, evaluation)}."""
-    model = current.config.model.to_spec().get("name")
     rows, evaluations = [], {}
-    planned = {current.baseline.key: current.baseline, **{n.key: n for n in current.singles.values()},
-               **{m.key: m for m in current.mixes}}
+    planned = current.model_nodes()
     for r in current.model_rows():
         row = ResultRow(name=r["name"], kind=r["kind"], datasets=r["datasets"], k=r["k"], node=r["node"],
                         metrics={b: v for b, v in r["metrics"].items() if b in benchmarks and v is not None},
-                        rank=r["rank"], model=model)
+                        rank=r["rank"], model=_model_name(planned[r["node"]].spec, exp.config or {}))
         rows.append(row)
         evaluations.update({ev.id: (row, ev) for b, ev in current.model_evaluations(planned[r["node"]]).items()
                             if b in benchmarks})
