@@ -5,7 +5,9 @@ Conditions of upstream's figures (../shared/reference/openstereo-weights/<stem>.
 OpenStereo at the recorded commit): CPU, one thread, batch 1, float32, 256×512. Also measured at 384×768 (no
 upstream figure). `--gpu`: batch 2 in bf16 autocast on CUDA, when present. Input: a crop of the real SceneFlow
 sample (../shared/data) with its GT and, for models that need them, its LSC super-pixel labels; random tensors
-when the sample is absent. Each (model, size) runs in a fresh process, so the peak resident memory (ru_maxrss) is
+when the sample is absent. The images go through `stereo.transforms.collate` as in training and evaluation, so
+they arrive channels-last strided (upstream's were contiguous NCHW); on the CPU the channels-last path is about
+15 % faster for LightStereo and differs from the NCHW one by ~1e-4 px. Each (model, size) runs in a fresh process, so the peak resident memory (ru_maxrss) is
 its own. Models come from the registry (every model with parameters), so new ones appear without edits here.
 
     python benchmarks/models.py [--models lightstereo-s,nmrf-swint] [--sizes 256x512,384x768] [--repeats 3] [--gpu]
