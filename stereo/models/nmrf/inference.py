@@ -68,19 +68,24 @@ class NeighbourWindowAttention(nn.Module):
         q = q * self.scale
         q_embed = q_embed * self.scale
         # The encodings depend on the two pixels, not on their candidates: the query-side term is computed per
-        # (query token, key pixel) and the key-side term per (query pixel, key token), then broadcast over the
-        # other side's N candidates (the same sums as on the T×T token grid, N times fewer products).
+        # (query token, key pixel) and the key-side term per (query pixel, key token), then spread over the other
+        # side's N candidates by a one-hot matmul (N times fewer products than on the T×T token grid, and dense
+        # tensors in backward, unlike broadcasting).
         Bw, h, T, d = q.shape
         q5, k5 = q.view(Bw, h, P, N, d), k.view(Bw, h, P, N, d)
-        by_query = torch.einsum("bhpnc,pqhc->bhpnq", q5, k_embed)          # [Bw, h, P, N, P]
-        by_key = torch.einsum("bhqmc,pqhc->bhpqm", k5, q_embed)            # [Bw, h, P, P, N]
-        attn = (q @ k.transpose(-2, -1)).view(Bw, h, P, N, P, N)
-        attn = attn.add_(by_query.unsqueeze(-1)).add_(by_key.unsqueeze(3)).view(Bw, h, T, T)
+        by_query = torch.einsum("bhpnc,pqhc->bhpnq", q5, k_embed).reshape(Bw, h, T, P)
+        by_key = torch.einsum("bhqmc,pqhc->bhpqm", k5, q_embed).reshape(Bw, h, P, T)
+        attn = q @ k.transpose(-2, -1)
+        if N == 1:
+            attn = attn + by_query + by_key
+        else:
+            spread = torch.eye(P, dtype=q.dtype, device=q.device).repeat_interleave(N, dim=0)   # [T, P] one-hot
+            attn = attn + by_query @ spread.t() + spread @ by_key
         if mask is not None:
             attn = (attn.view(B, -1, self.num_heads, T, T) + mask[None, :, None]).view(-1, self.num_heads, T, T)
         attn = F.softmax(attn, dim=-1, dtype=attn.dtype)
-        per_pixel = attn.view(Bw, h, P, N, P, N).sum(dim=-1)                # attention summed over key candidates
-        x = attn @ v + torch.einsum("bhpnq,pqhc->bhpnc", per_pixel, v_embed).reshape(Bw, h, T, d)
+        per_pixel = attn if N == 1 else attn @ spread          # attention summed over each key pixel's candidates
+        x = attn @ v + torch.einsum("bhpnq,pqhc->bhpnc", per_pixel.view(Bw, h, P, N, P), v_embed).reshape(Bw, h, T, d)
         x = from_windows(x, B, H, W, wh, ww, N)
         if self.shift:
             x = torch.roll(x, shifts=(self.shift, self.shift), dims=(1, 2))
