@@ -279,6 +279,7 @@ class Planner:
         the file is read as data only). Foreign layouts record no name: their keys are checked when loaded."""
         if self.model.external:
             return
+        from stereo.errors import StereoError
         from stereo.models import canonical_name
         from stereo.models.checkpoint import recorded_model
         where = (f"models[{self.config.models.index(self.model)}].pretrain.checkpoint"
