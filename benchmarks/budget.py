@@ -23,6 +23,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from orchestrator.budget import fidelity  # noqa: E402
 from orchestrator.cli import main  # noqa: E402
 from orchestrator.cli.demo import demo_config  # noqa: E402
 from orchestrator.demo_corpus import build_demo_corpus  # noqa: E402
@@ -76,7 +77,9 @@ def main_(argv=None) -> int:
     s_total = training_seconds(results)
     measured, _ = rank(path, results, "--budget", "halving", *knobs)
 
-    b, f = measured["budget"], measured["fidelity"] or {}
+    b = measured["budget"]
+    order = [e["dataset"] for e in measured["entries"]]
+    f = fidelity(order, [e["dataset"] for e in full["entries"]], 3)   # the goal's top-3, whatever --keep is
     fine = config["schedule"]["finetune"]
     print(f"demo corpus, full scale: {len(full['entries'])} datasets, fine-tune {fine['iters']} iterations x batch "
           f"{fine['batch_size']}")
@@ -92,7 +95,7 @@ def main_(argv=None) -> int:
     tau = f.get("kendall_tau")
     print(f"Kendall's tau {tau:.3f}; top-{f.get('top_k')} identical: {f.get('top_k_identical')} "
           f"({f.get('top_k_overlap')} in common)" if tau is not None else "no fidelity: full ranking incomplete")
-    goal = bool(f) and f["top_k_identical"] and tau is not None and tau >= 0.8 and b["fraction"] <= 0.4
+    goal = f["top_k_identical"] and tau is not None and tau >= 0.8 and b["fraction"] <= 0.4
     print(f"goal (top-3 identical, tau >= 0.8, <= 40 % of the iterations): {'met' if goal else 'not met'}")
     print(json.dumps({"budget": b, "fidelity": f, "rungs": halved["rungs"], "training_seconds_halving": s_halving,
                       "training_seconds_full": s_total, "wall_halving_s": t_halving,

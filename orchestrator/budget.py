@@ -166,18 +166,19 @@ def read_standing(store, config, dataset, trained_key: str, iteration: int, iter
     return out
 
 
-def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -> list[float]:
-    """Fractions of the segments already done for these fine-tunes (a halving run's pauses): planning them
-    again lets a full run continue each paused training instead of starting it over."""
+def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -> dict[str, list[float]]:
+    """{fine-tune key: fractions of its segments already done} (a halving run's pauses): planning each
+    fine-tune's own pauses again lets a full run continue it instead of starting over, and trains no
+    segment that was never asked for."""
     from orchestrator.store import DONE
 
     by_key = {node.key: node for node in singles.values()}
-    out = set()
+    out: dict[str, set[float]] = {}
     for row in store.nodes(experiment_id=experiment_id):
         if row.kind == SEGMENT and row.state == DONE and row.spec.get("segment_of") in by_key:
             iters = int(by_key[row.spec["segment_of"]].spec["schedule"]["iters"])
-            out.add(int(row.spec["stop_at"]) / iters)
-    return sorted(out)
+            out.setdefault(row.spec["segment_of"], set()).add(int(row.spec["stop_at"]) / iters)
+    return {key: sorted(fractions) for key, fractions in out.items()}
 
 
 def full_order(store, config, planner, singles) -> list[str] | None:

@@ -173,6 +173,7 @@ class Planner:
         self._synth: dict[str, PlanNode] = {}
         # fractions of a schedule at which fine-tunes and mixes are also evaluated (orchestrator.segments)
         self.fractions: tuple[float, ...] = tuple(config.evaluation.at)
+        self.extra_fractions: dict[str, tuple[float, ...]] = {}   # per model node key: its paused segments
 
     def for_model(self, model: ModelConfig) -> "Planner":
         """A planner of another configured model sharing this one's dataset fingerprints and synth nodes."""
@@ -335,7 +336,7 @@ class Planner:
         for ev in self.evaluations(model):
             plan.add(ev)
         from orchestrator.segments import add_segments
-        add_segments(self, plan, model, self.fractions)
+        add_segments(self, plan, model, sorted(set(self.fractions) | set(self.extra_fractions.get(model.key, ()))))
         return model
 
     def baseline_plan(self) -> tuple[Plan, PlanNode]:

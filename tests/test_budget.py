@@ -245,3 +245,18 @@ def test_halving_pauses_stops_and_a_full_run_continues_to_the_uninterrupted_weig
     budget = json.loads((out / "budget.json").read_text())
     cells = [c.get("value") for c in budget["rows"][0]["cells"]]
     assert cells[1:5] == [6, 8, 75.0, measured["fidelity"]["kendall_tau"]]
+
+
+def test_a_full_run_replans_each_fine_tunes_own_pauses_and_no_others(tmp_path):
+    from orchestrator.cli.rank import plan_rank
+    cfg = load_config(tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, extra={"evaluation": {"at": [0.5]}}))
+    _, plan, _, singles = plan_rank(cfg)
+    alpha, beta = singles["alpha"], singles["beta"]
+    assert [s.spec["stop_at"] for s in segments_of(plan, alpha.key)] == [2]
+    _, plan, _, singles = plan_rank(cfg, paused={alpha.key: [0.25]})   # alpha was paused at iteration 1 once
+    assert [s.spec["stop_at"] for s in segments_of(plan, alpha.key)] == [1, 2]
+    assert [s.spec["stop_at"] for s in segments_of(plan, beta.key)] == [2]
+    first, second = segments_of(plan, alpha.key)
+    assert second.spec["resume"] == first.key and singles["alpha"].spec["resume"] == second.key
+    assert {s.key for s in segments_of(plan, alpha.key)} == {segment_key(alpha.key, 1), segment_key(alpha.key, 2)}
+    assert singles["alpha"].key == alpha.key                             # pauses never change a key

@@ -50,16 +50,17 @@ def model_metrics(store, model_key: str, config) -> dict[str, float | None]:
             for e in store.evaluations(model_keys=[model_key])}
 
 
-def plan_rank(config, fractions=()):
+def plan_rank(config, fractions=(), paused=None):
     """Plan (datasets checked, fingerprints taken) before anything is stored or started:
     (planner, plan, baseline node, singles) of the ranking model; with several models the plan also holds
     every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
     `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
-    rungs; a paused run's stored segments)."""
+    rungs); `paused`: {fine-tune key: fractions of its stored segments} (`budget.stored_fractions`)."""
     from orchestrator.plan import model_planners, preflight
     preflight(config)
     planner, *others = model_planners(config)
     planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
+    planner.extra_fractions = dict(paused or {})
     plan, base, singles = planner.rank_plan()
     for other in others:
         plan.extend(other.baseline_plan()[0])
@@ -107,9 +108,10 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     from orchestrator.ranking import measured_candidates, rank
     from orchestrator.scheduler import execute, summarize
     planner, plan, base, singles = planned or plan_rank(config)
-    paused = [f for f in stored_fractions(store, experiment_id, singles) if f not in planner.fractions]
-    if paused:
-        planner, plan, base, singles = plan_rank(config, paused)
+    paused = {key: [f for f in fs if f not in planner.fractions]
+              for key, fs in stored_fractions(store, experiment_id, singles).items()}
+    if any(paused.values()):
+        planner, plan, base, singles = plan_rank(config, paused=paused)
     report = execute(config, store, plan, experiment_id, retry_failed=args.retry_failed, rerun=args.rerun,
                      display=not args.quiet)
     if not args.quiet:
