@@ -246,6 +246,11 @@ def test_halving_pauses_stops_and_a_full_run_continues_to_the_uninterrupted_weig
     cells = [c.get("value") for c in budget["rows"][0]["cells"]]
     assert cells[1:5] == [6, 8, 75.0, measured["fidelity"]["kendall_tau"]]
 
+    # a halving ranking is a ranking of the current fine-tunes: `mix --no-run` builds on it as it stands
+    mixed = _run_json(["--config", str(at), "--results", str(r2), "mix", "--up-to", "1", "--no-run", "--quiet",
+                       "--json"], capsys)
+    assert [m["datasets"] for m in mixed["mixes"]] == [[measured["entries"][0]["dataset"]]]
+
 
 def test_a_full_run_replans_each_fine_tunes_own_pauses_and_no_others(tmp_path):
     from orchestrator.cli.rank import plan_rank
@@ -260,3 +265,4 @@ def test_a_full_run_replans_each_fine_tunes_own_pauses_and_no_others(tmp_path):
     assert second.spec["resume"] == first.key and singles["alpha"].spec["resume"] == second.key
     assert {s.key for s in segments_of(plan, alpha.key)} == {segment_key(alpha.key, 1), segment_key(alpha.key, 2)}
     assert singles["alpha"].key == alpha.key                             # pauses never change a key
+

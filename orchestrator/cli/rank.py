@@ -80,17 +80,21 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     """Run the rank plan and store its ranking; returns (exit code, {"ranking_id", "entries", "failures",
     "baseline", "budget"}; halving adds "rungs" and "fidelity")."""
     from orchestrator import budget
+    from orchestrator.results import ranked_nodes, ranking_basis
     if getattr(args, "budget", "full") == "halving":
         planned = plan_rank(config, budget.rungs(config, args.eta))
         code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
                                            seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
                                            display=not args.quiet)
         planner, base = planned[0], planned[2]
+        # the basis names each dataset's fine-tune (a stopped one's entry names the segment it reached), so
+        # `mix` builds on a halving ranking as on a full one
+        finetunes = {name: planned[3][name].key for name in ranked_nodes(outcome["entries"], outcome["failures"])}
     else:
         code, outcome = _run_full(config, store, experiment_id, args, planned)
         planner, base = outcome.pop("planner"), outcome.pop("base")
-    from orchestrator.results import ranked_nodes, ranking_basis
-    outcome["basis"] = ranking_basis(planner, ranked_nodes(outcome["entries"], outcome["failures"]))
+        finetunes = ranked_nodes(outcome["entries"], outcome["failures"])
+    outcome["basis"] = ranking_basis(planner, finetunes)
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
                                    basis=outcome["basis"])
     if outcome["budget"]["strategy"] != "full":  # kept apart too: the report's budget table after a full run

@@ -17,14 +17,15 @@ def load_budget(store, exp) -> dict | None:
     if ranking is None or not ranking.entries:
         return None
     sched = ((exp.config or {}).get("schedule") or {}).get("finetune") or {}
+    basis = getattr(ranking, "basis", None) or {}
     return {"entries": list(ranking.entries), "failures": list(ranking.failures or []),
+            "finetunes": dict(basis.get("finetunes") or {}),
             "iters": int(sched.get("iters", 0) or 0), "batch": int(sched.get("batch_size", 1) or 1)}
 
 
 def budget_summary(data) -> dict | None:
     """The figures of `rank --budget halving --json` ("budget" and "fidelity") from the report's data."""
     from orchestrator.budget import budget_figures, fidelity
-    from orchestrator.report.tables import rank_rows
 
     b = data.budget
     if not b or not b["iters"]:
@@ -35,7 +36,9 @@ def budget_summary(data) -> dict | None:
     order = [e["dataset"] for e in b["entries"]]
     singles = [r for r in data.of_ranking_model(data.of_kind("single", imported=False))
                if r.datasets and r.datasets[0] in reached]
-    ranked = [s.row.datasets[0] for s in rank_rows(singles, data.benchmarks) if s.rank is not None]
+    # the full ranking's order by mean (the report's own ranks follow the stored, i.e. the halving, ranking)
+    complete = [r for r in singles if r.mean(data.benchmarks) is not None]
+    ranked = [r.datasets[0] for r in sorted(complete, key=lambda r: (r.mean(data.benchmarks), r.datasets[0]))]
     if sorted(ranked) == sorted(order) and not b["failures"]:
         out["fidelity"] = fidelity(order, ranked, TOP_K)
     return out

@@ -41,11 +41,14 @@ def order_curves(curves: list[Curve], benchmarks: list[str]) -> list[Curve]:
     return sorted((c for c in curves if c.points), key=key)
 
 
-def load_curves(store, exp, benchmarks: list[str], rows) -> list[Curve]:
-    """The experiment's curves from the store: segment links (role `segment`) and the rows' own evaluations.
-    Empty when no training of the experiment was evaluated before its end."""
-    links = store.links(exp.id)
-    segments = [link for link in links if link.role == "segment"]
+def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None = None) -> list[Curve]:
+    """The experiment's curves from the store: segment links (role `segment`) of the rows' trainings (and of
+    `models`, e.g. the fine-tunes a halving ranking stopped) and the rows' own evaluations. Empty when no
+    training was evaluated before its end."""
+    wanted = {r.node for r in rows if r.node} | set(models or ())
+    links = [link for link in store.links(exp.id) if link.role == "segment"]
+    specs = {n.key: n.spec for n in store.nodes([link.node_key for link in links])}
+    segments = [link for link in links if (specs.get(link.node_key) or {}).get("segment_of") in wanted]
     if not segments:
         return []
     nodes = {n.key: n for n in store.nodes([link.node_key for link in segments] +
@@ -53,7 +56,7 @@ def load_curves(store, exp, benchmarks: list[str], rows) -> list[Curve]:
     keyed = [link.node_key for link in segments] + [r.node for r in rows if r.node and r.kind in ("single", "mix")]
     values: dict[str, dict[str, float | None]] = {}
     for ev in store.evaluations(keyed):
-        if ev.protocol == exp.protocol and ev.benchmark in benchmarks:
+        if ev.protocol.split("+")[0] == exp.protocol and ev.benchmark in benchmarks:
             values.setdefault(ev.model_key, {})[ev.benchmark] = ev.value
     curves: dict[str, Curve] = {}
 
