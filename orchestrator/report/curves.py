@@ -41,10 +41,13 @@ def order_curves(curves: list[Curve], benchmarks: list[str]) -> list[Curve]:
     return sorted((c for c in curves if c.points), key=key)
 
 
-def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None = None) -> list[Curve]:
+def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None = None,
+                metrics: dict[str, str] | None = None) -> list[Curve]:
     """The experiment's curves from the store: segment links (role `segment`) of the rows' trainings (and of
     `models`, e.g. the fine-tunes a halving ranking stopped) and the rows' own evaluations. Empty when no
-    training was evaluated before its end."""
+    training was evaluated before its end. Values are read by `metrics` (benchmark -> the configured headline
+    metric; default: the one recorded)."""
+    from orchestrator.results import headline
     wanted = {r.node for r in rows if r.node} | set(models or ())
     links = [link for link in store.links(exp.id) if link.role == "segment"]
     specs = {n.key: n.spec for n in store.nodes([link.node_key for link in links])}
@@ -57,7 +60,8 @@ def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None
     values: dict[str, dict[str, float | None]] = {}
     for ev in store.evaluations(keyed):
         if ev.protocol.split("+")[0] == exp.protocol and ev.benchmark in benchmarks:
-            values.setdefault(ev.model_key, {})[ev.benchmark] = ev.value
+            values.setdefault(ev.model_key, {})[ev.benchmark] = headline(ev, (metrics or {}).get(ev.benchmark,
+                                                                                               ev.metric))
     curves: dict[str, Curve] = {}
 
     def curve(model_key: str, name: str, kind: str, k, iters: int) -> Curve:

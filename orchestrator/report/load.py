@@ -237,7 +237,8 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     from orchestrator.report.budget_table import load_budget
     from orchestrator.report.curves import load_curves
     data.budget = load_budget(store, exp)
-    data.curves = load_curves(store, exp, bench, rows, set((data.budget or {}).get("finetunes", {}).values()))
+    data.curves = load_curves(store, exp, bench, rows, set((data.budget or {}).get("finetunes", {}).values()),
+                              data.metrics)
     if per_image:
         _per_image(store, data, evaluations)
     if predictions:
