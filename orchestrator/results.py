@@ -26,7 +26,8 @@ def scored_protocol(planner: Planner, benchmark) -> str:
 
 def ranking_basis(planner: Planner, finetunes: dict[str, str]) -> dict:
     """What a ranking is made from: per benchmark the metric and protocol, and per dataset the key of the trained
-    node it ranked (the fine-tune; a segment of it where `rank --budget halving` stopped the dataset early)."""
+    node it ranked: the fine-tune, also where `rank --budget halving` stopped it early (the entry then names the
+    segment it reached), so that `mix` builds on a halving ranking of the current fine-tunes."""
     return {"benchmarks": {b.benchmark: {"metric": b.metric, "protocol": scored_protocol(planner, b)}
                            for b in planner.config.benchmarks},
             "finetunes": dict(finetunes)}
