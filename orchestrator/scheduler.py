@@ -559,14 +559,6 @@ def open_store(config, create: bool = True) -> Store:
     return Store(config.store, create=create, retry_seconds=config.store_retry_seconds)
 
 
-def stored_experiment(store: Store, config):
-    """The configuration's experiment row, for commands that only read results (status, export)."""
-    experiment = store.experiment(config.name)
-    if experiment is None:
-        raise StereoError(f"store {config.store_display} holds no experiment {config.name!r} (run `orchestrate rank`)")
-    return experiment
-
-
 def register_experiment(store: Store, config) -> int:
     """Record (or refresh) the experiment row: name, protocol, benchmark order and the configuration as data."""
     raw = json.loads(json.dumps(config.raw, default=str)) if config.raw else {}

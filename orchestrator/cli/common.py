@@ -43,7 +43,7 @@ def add_dataset_arguments(parser, *, allow_name: bool = True) -> None:
     parser.add_argument("--pass", dest="pass_", default=None, choices=["clean", "final"],
                         help="render pass (sceneflow, sintel; default clean)")
     parser.add_argument("--resolution", default=None, choices=["Q", "H", "F"],
-                        help="MiddEval3 resolution (default H, as the paper)")
+                        help="MiddEval3 resolution (default: H, as the paper)")
     parser.add_argument("--split", default=None, help="text file restricting the samples (names or relative paths)")
     parser.add_argument("--decoder", default=None, help="disparity decoder for the `list` format")
     parser.add_argument("--scale", type=float, default=None, help="disparity scale for the `list` format")

@@ -24,7 +24,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
                         help="a family-specific option, e.g. --param variant=png100 (dynamicreplica), "
                              "--param list=train.txt (list); repeatable")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    parser.add_argument("--workers", type=int, default=1, help="files decoded in parallel (default 1)")
+    parser.add_argument("--workers", type=int, default=1, help="files decoded in parallel (default: 1)")
 
 
 def register(subparsers) -> None:

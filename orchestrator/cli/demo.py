@@ -32,7 +32,7 @@ def register(subparsers) -> None:
                     "minutes on 2 CPU cores; --quick runs the same graph at a scale that takes about a minute. "
                     "The numbers are about the stand-ins, not the real datasets.")
     p.add_argument("--quick", action="store_true", help="tiny scale (about a minute; for tests)")
-    p.add_argument("--up-to", dest="up_to", type=int, default=11, metavar="K", help="largest mix (default 11)")
+    p.add_argument("--up-to", dest="up_to", type=int, default=11, metavar="K", help="largest mix (default: 11)")
     p.add_argument("--no-report", action="store_true", help="skip `report` at the end")
     p.add_argument("--retry-failed", action="store_true", help="run failed nodes again")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

@@ -19,7 +19,7 @@ def register(subparsers) -> None:
         description="Print every measured row (baseline, single-dataset fine-tunes in rank order, mixes, custom "
                     "runs) and every imported row of the experiment: headline metric per benchmark, mean, rank "
                     "and node key. Reads the store only.")
-    p.add_argument("--format", choices=["csv", "json"], default="csv", help="output format (default csv)")
+    p.add_argument("--format", choices=["csv", "json"], default="csv", help="output format (default: csv)")
     p.add_argument("--out", default=None, help="write to this file instead of stdout")
     p.set_defaults(func=run)
 
@@ -85,14 +85,16 @@ def to_frame(table: dict):
 
 
 def run(args) -> int:
-    from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import open_store, stored_experiment
-    config = load_config_from_args(args)
-    store = open_store(config, create=False)
+    from orchestrator.cli._locate import locate
+    located = locate(args)
+    store = located.open_store()
     try:
-        from orchestrator.results import current_results_here
-        experiment = stored_experiment(store, config)
-        table = export_table(store, experiment, current_results_here(store, config, experiment.id, "export"))
+        experiment = located.stored_experiment(store)
+        current = None
+        if located.config is not None:     # the rows of the current configuration's plan
+            from orchestrator.results import current_results_here
+            current = current_results_here(store, located.config, experiment.id, "export")
+        table = export_table(store, experiment, current)
     finally:
         store.close()
     if args.format == "json":

@@ -34,16 +34,15 @@ def find_node(store, experiment_id: int | None, pattern: str):
 
 
 def run(args) -> int:
-    from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import open_store
-    config = load_config_from_args(args)
-    store = open_store(config, create=False)
+    from orchestrator.cli._locate import locate
+    located = locate(args)
+    store = located.open_store()
     try:
-        exp = store.experiment(config.name)
+        exp = store.experiment(located.experiment)
         node = find_node(store, exp.id if exp else None, args.node)
     finally:
         store.close()
-    run_dir = Path(node.run_dir) if node.run_dir else config.runs_dir / node.key
+    run_dir = Path(node.run_dir) if node.run_dir else located.results / "runs" / node.key
     print(f"# {node.name} [{node.key}] {node.state}, attempts {node.attempts}, run folder {run_dir}", file=sys.stderr)
     name = "log.jsonl" if args.train else "job.log"
     path = run_dir / name

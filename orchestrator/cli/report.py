@@ -25,21 +25,11 @@ Examples:
 
 
 def store_from_args(args, *, create: bool):
-    """(store, experiment name, results folder) the global options name. The store is --store URL, else the
-    configuration's, else RESULTS/experiments.db; the experiment is the configuration's (None when --store is
-    given without --config, or without a configuration file), so a report needs no configuration when only a
-    store is at hand."""
-    from orchestrator.config import config_path_from_args, load_config_from_args
-    from orchestrator.store import Store
-
-    url, experiment = getattr(args, "store", None), None
-    results = Path(getattr(args, "results", None) or "results")
-    if (getattr(args, "config", None) or not url) and config_path_from_args(args).exists():
-        config = load_config_from_args(args)
-        url, experiment, results = url or config.store, config.name, config.results_dir
-    if not url:
-        url = f"sqlite:///{(results / 'experiments.db').resolve()}"
-    return Store(url, create=create), experiment, results
+    """(store, experiment name or None, results folder) the global options and the working folder name (the
+    one rule of `orchestrator.cli._locate`); a report needs no configuration when only a store is at hand."""
+    from orchestrator.cli._locate import locate
+    located = locate(args)
+    return located.open_store(create=create), located.experiment, located.results
 
 
 def register(subparsers) -> None:
@@ -49,8 +39,8 @@ def register(subparsers) -> None:
                     "or evaluates). Numbers are rounded once, here, to two decimals; missing results show as –.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--format", default="markdown", metavar="FORMAT",
-                   help="latex, markdown or json (default markdown)")
-    p.add_argument("--out", default=None, help="output folder (default RESULTS/reports/)")
+                   help="latex, markdown or json (default: markdown)")
+    p.add_argument("--out", default=None, help="output folder (default: RESULTS/reports/)")
     p.add_argument("--experiment", default=None,
                    help="experiment name (default: the configuration's, else the most recent in the store)")
     p.add_argument("--benchmarks", default=None, metavar="B1,B2",
@@ -58,8 +48,8 @@ def register(subparsers) -> None:
     p.add_argument("--ci", action="store_true",
                    help="bootstrap 95%% intervals of the means from the per-image metrics, each rank's "
                         "probability, and a flag (≈) on ranks the data cannot separate from the next")
-    p.add_argument("--boot", type=int, default=1000, help="bootstrap resamples for --ci (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    p.add_argument("--boot", type=int, default=1000, help="bootstrap resamples for --ci (default: 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default: 0)")
     p.add_argument("--runs", default=None, metavar="ROW1,ROW2",
                    help="rows shown in the qualitative figure (default: baseline, best single, best mix)")
     p.add_argument("--no-figures", action="store_true", help="tables only")

@@ -1,25 +1,56 @@
-"""`orchestrate status`: every node of the experiment with its state, progress, duration and failure reason."""
+"""`orchestrate status`: a summary per kind of node, then every node in plan order with its state, progress,
+duration and failure reason. Reads the store (and the run folders' training logs) only."""
 from __future__ import annotations
 
+import re
+import sys
 import time
 
 from orchestrator.cli.common import emit_json
+
+KIND_ORDER = ("synth", "pretrain", "finetune", "mix", "segment", "evaluate")    # the order nodes are planned in
+TRAINED = ("pretrain", "finetune", "mix", "segment")                 # nodes with a training log
+STATES = ("pending", "running", "done", "failed", "interrupted", "stale")
+FAILED = ("failed", "interrupted", "stale")
+WIDTH = 100
+EPILOG = """\
+States: pending (not started), running, done, failed, interrupted (stopped; resumes on the next run), stale
+(running, but its lease expired: the orchestrator that ran it is gone). The summary's ETA is the remaining work
+at the measured speed (training iterations per second, seconds per evaluation), as if run one after another.
+
+Examples:
+  orchestrate status --kind mix
+  orchestrate status --failed
+  orchestrate status --watch 10
+  orchestrate status --json
+"""
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "status", help="every node: state, progress, duration, failures",
-        description="List the nodes of the experiment in the store (--results / --store): state (pending, running, "
-                    "done, failed, interrupted), training progress from the run's log, duration, host, attempts "
-                    "and the first line of a failure. Reads the store only.")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
-    p.add_argument("--failed", action="store_true", help="only failed and interrupted nodes")
+        description="Summarise the experiment's nodes per kind (done, running, failed, pending, ETA), then list "
+                    "them in plan order: state, training progress from the run's log, duration, key and the "
+                    "first line of a failure. Reads the store only.", epilog=EPILOG)
+    p.add_argument("--kind", action="append", default=[], choices=KIND_ORDER,
+                   help="only nodes of this kind (repeatable)")
+    p.add_argument("--state", action="append", default=[], choices=STATES,
+                   help="only nodes in this state (repeatable)")
+    p.add_argument("--failed", action="store_true", help="only failed, interrupted and stale nodes")
+    p.add_argument("--watch", nargs="?", type=float, const=5.0, default=None, metavar="SECONDS",
+                   help="refresh in place every SECONDS (5 when not given) until nothing runs or is pending")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
 
 
+def natural_key(text: str) -> list:
+    """Sort key under which mix:2 comes before mix:10."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", text)]
+
+
 def node_rows(store, experiment_id: int) -> list[dict]:
+    """Every node of the experiment as a plain row, in plan order (kind, then name in natural order)."""
     from pathlib import Path
-    from orchestrator.plan import KINDS
     from orchestrator.scheduler import last_log_record
     from orchestrator.store import RUNNING
     now = time.time()
@@ -27,9 +58,9 @@ def node_rows(store, experiment_id: int) -> list[dict]:
     nodes = store.nodes(experiment_id=experiment_id)
     for n in nodes:
         progress = None
-        if n.kind in ("pretrain", "finetune", "mix", "segment") and n.run_dir and n.state != "done":
+        iters = (n.spec.get("stop_at") or (n.spec.get("schedule") or {}).get("iters")) if n.kind in TRAINED else None
+        if n.kind in TRAINED and n.run_dir and n.state != "done":
             rec = last_log_record(Path(n.run_dir))
-            iters = (n.spec.get("schedule") or {}).get("iters")
             if rec:
                 progress = {"iter": rec.get("iter"), "iters": iters, "loss": rec.get("loss"),
                             "it_s": rec.get("it_s"), "eta_s": rec.get("eta_s")}
@@ -39,47 +70,139 @@ def node_rows(store, experiment_id: int) -> list[dict]:
         lease_ok = n.state != RUNNING or (n.lease_expires or 0) > now
         rows.append({"key": n.key, "name": n.name, "kind": n.kind, "state": n.state if lease_ok else "stale",
                      "attempts": n.attempts, "seconds": seconds, "host": n.host, "job_id": n.job_id,
-                     "progress": progress, "error": n.error, "code_commit": n.code_commit, "code_dirty": n.code_dirty})
+                     "iters": iters, "progress": progress, "error": n.error, "code_commit": n.code_commit,
+                     "code_dirty": n.code_dirty})
     from orchestrator.executors.slurm import node_slurm_states  # nodes run as Slurm jobs: newest job and its state
     slurm = node_slurm_states((n.key, n.job_id, n.run_dir) for n in nodes if n.state != "done")
     for r in rows:
         r["slurm"] = slurm.get(r["key"])
-    order = {kind: i for i, kind in enumerate(KINDS)}
-    rows.sort(key=lambda r: (order.get(r["kind"], len(order)), r["name"]))
+    order = {kind: i for i, kind in enumerate(KIND_ORDER)}
+    rows.sort(key=lambda r: (order.get(r["kind"], len(order)), natural_key(r["name"])))
     return rows
 
 
-def run(args) -> int:
-    from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import format_seconds, open_store, stored_experiment
-    config = load_config_from_args(args)
-    store = open_store(config, create=False)
-    try:
-        exp = stored_experiment(store, config)
-        rows = node_rows(store, exp.id)
-    finally:
-        store.close()
-    if args.failed:
-        rows = [r for r in rows if r["state"] in ("failed", "interrupted", "stale")]
-    counts: dict[str, int] = {}
-    for r in rows:
-        counts[r["state"]] = counts.get(r["state"], 0) + 1
-    if args.json:
-        emit_json({"experiment": config.name, "store": config.store_display, "counts": counts, "nodes": rows})
-        return 0
-    print(f"{'node':<28} {'kind':<9} {'state':<12} {'progress':<22} {'time':>8}  {'key':<20} note")
+def summary(rows: list[dict]) -> list[dict]:
+    """Per kind: done, running, failed (failed, stale), pending (pending, interrupted) and the ETA in seconds
+    (None when nothing has been measured yet)."""
+    trained = [r for r in rows if r["state"] == "done" and r["iters"] and r["seconds"]]
+    speed_all = sum(r["iters"] for r in trained) / sum(r["seconds"] for r in trained) if trained else None
+    out = []
+    for kind in KIND_ORDER:
+        mine = [r for r in rows if r["kind"] == kind]
+        if not mine:
+            continue
+        count = {s: sum(r["state"] in group for r in mine)
+                 for s, group in (("done", ("done",)), ("running", ("running",)), ("failed", ("failed", "stale")),
+                                  ("pending", ("pending", "interrupted")))}
+        out.append({"kind": kind, "nodes": len(mine), **count, "eta_s": _eta(mine, speed_all)})
+    return out
+
+
+def _eta(rows: list[dict], speed_all: float | None) -> float | None:
+    """Remaining seconds of these nodes at the measured speed (0 when nothing is left)."""
+    left = [r for r in rows if r["state"] in ("running", "pending", "interrupted")]
+    if not left:
+        return 0.0
+    done = [r for r in rows if r["state"] == "done" and r["seconds"]]
+    if rows[0]["iters"] is None:     # evaluations and synth: seconds per node
+        per_node = sum(r["seconds"] for r in done) / len(done) if done else None
+        if per_node is None:
+            return None
+        running = [r for r in left if r["state"] == "running"]
+        return per_node * (len(left) - len(running)) + sum(max(0.0, per_node - (r["seconds"] or 0)) for r in running)
+    measured = [r for r in done if r["iters"]]
+    speed = sum(r["iters"] for r in measured) / sum(r["seconds"] for r in measured) if measured else speed_all
+    total = 0.0
+    for r in left:
+        p = r["progress"] or {}
+        rate = p.get("it_s") or speed
+        if rate is None or not r["iters"]:
+            return None
+        total += max(0, r["iters"] - (p.get("iter") or 0)) / rate
+    return total
+
+
+def select(rows: list[dict], kinds, states, failed: bool) -> list[dict]:
+    if kinds:
+        rows = [r for r in rows if r["kind"] in kinds]
+    if states:
+        rows = [r for r in rows if r["state"] in states]
+    if failed:
+        rows = [r for r in rows if r["state"] in FAILED]
+    return rows
+
+
+def render(name: str, summ: list[dict], rows: list[dict], total: int) -> list[str]:
+    """The text view: summary table, then one row per node, no line wider than WIDTH."""
+    from orchestrator.scheduler import format_seconds
+    lines = [f"experiment {name}: {total} nodes",
+             f"{'kind':<9}{'nodes':>6}{'done':>6}{'running':>8}{'failed':>7}{'pending':>8}  {'ETA':>8}"]
+    for s in summ:
+        eta = "-" if s["eta_s"] is None else ("" if s["eta_s"] == 0 else format_seconds(s["eta_s"]))
+        lines.append(f"{s['kind']:<9}{s['nodes']:>6}{s['done']:>6}{s['running']:>8}{s['failed']:>7}"
+                     f"{s['pending']:>8}  {eta:>8}")
+    lines.append("")
+    lines.append(f"{'node':<24} {'kind':<8} {'state':<11} {'progress':<15} {'time':>7}  {'key':<10} note")
     for r in rows:
         prog = ""
         p = r["progress"]
         if p and p.get("iter") is not None:
             prog = f"{p['iter']}/{p.get('iters') or '?'}"
             if isinstance(p.get("eta_s"), (int, float)) and r["state"] == "running":
-                prog += f" ETA {format_seconds(p['eta_s'])}"
+                prog += f" {format_seconds(p['eta_s'])}"
         took = format_seconds(r["seconds"]) if r["seconds"] is not None else ""
-        note = ((r["error"] or "").strip().splitlines() or [""])[0][:100]
+        note = ((r["error"] or "").strip().splitlines() or [""])[0]
         if r.get("slurm"):
-            note = f"slurm {r['slurm']['job_id']} {r['slurm']['state'] or '?'}" + (f"  {note}" if note else "")
+            note = f"slurm {r['slurm']['job_id']} {r['slurm']['state'] or '?'}" + (f" {note}" if note else "")
         state = r["state"] + (f" ({r['attempts']})" if r["attempts"] and r["attempts"] > 1 else "")
-        print(f"{r['name']:<28} {r['kind']:<9} {state:<12} {prog:<22} {took:>8}  {r['key']:<20} {note}")
-    print("  ".join(f"{k}: {v}" for k, v in sorted(counts.items())) or "no nodes")
-    return 0
+        node = r["name"] if len(r["name"]) <= 24 else r["name"][:23] + "…"
+        line = f"{node:<24} {r['kind']:<8} {state:<11} {prog:<15} {took:>7}  {r['key'][:10]:<10} {note}"
+        lines.append(line if len(line) <= WIDTH else line[:WIDTH - 1] + "…")
+    if not rows:
+        lines.append("(no node matches the filters)")
+    return lines
+
+
+def snapshot(located, args) -> tuple[dict, list[str]]:
+    """(JSON object, text lines) of the experiment now."""
+    store = located.open_store()
+    try:
+        exp = located.stored_experiment(store)
+        rows = node_rows(store, exp.id)
+    finally:
+        store.close()
+    summ = summary(rows)
+    shown = select(rows, args.kind, args.state, args.failed)
+    counts: dict[str, int] = {}
+    for r in shown:
+        counts[r["state"]] = counts.get(r["state"], 0) + 1
+    obj = {"experiment": exp.name, "store": located.store_display, "counts": counts, "summary": summ, "nodes": shown}
+    return obj, render(exp.name, summ, shown, len(rows))
+
+
+def run(args) -> int:
+    from orchestrator.cli._locate import locate
+    located = locate(args)
+    if args.watch is None:
+        obj, lines = snapshot(located, args)
+        if args.json:
+            emit_json(obj)
+        else:
+            print("\n".join(lines))
+        return 0
+    if args.json:
+        from stereo.errors import StereoError
+        raise StereoError("--watch refreshes a text view; use --json without --watch (one object per call)")
+    tty = sys.stdout.isatty()
+    try:
+        while True:
+            obj, lines = snapshot(located, args)
+            stamp = time.strftime("%H:%M:%S")
+            text = "\n".join(lines + [f"({stamp}, every {args.watch:g} s; Ctrl-C stops)"])
+            sys.stdout.write(("\033[H\033[J" if tty else "") + text + "\n")
+            sys.stdout.flush()
+            if not any(s["running"] or s["pending"] for s in obj["summary"]):
+                return 0
+            time.sleep(max(0.2, args.watch))
+    except KeyboardInterrupt:
+        return 0

@@ -42,7 +42,7 @@ def register(subparsers) -> None:
     p.add_argument("--depth-kind", default="inverse", choices=["inverse", "metric"],
                    help="inverse depth (Depth Anything, MiDaS; default) or metric depth")
     p.add_argument("--depth-scale", type=float, default=100.0, metavar="X",
-                   help="16-bit PNG depth holds value*X (default 100, as Stereo Anything stored DA-V2 output)")
+                   help="16-bit PNG depth holds value*X (default: 100, as Stereo Anything stored DA-V2 output)")
     p.add_argument("--fill", default="random", choices=["random", "telea", "ns", "none", "command"],
                    help="hole filling: another image colour-matched (default), OpenCV Telea / Navier-Stokes "
                         "inpainting, none (holes stay black), or an external command")
@@ -52,9 +52,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="run seed; per-image seeds derive from (seed, name)")
     p.add_argument("--width", type=int, default=None, help="exact output width (with --height)")
     p.add_argument("--height", type=int, default=None, help="exact output height (with --width)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default: 1)")
     p.add_argument("--png-compression", type=int, default=1, metavar="0-9",
-                   help="PNG compression level of written images (default 1: fast, lossless)")
+                   help="PNG compression level of written images (default: 1: fast, lossless)")
     p.add_argument("--json", action="store_true", help="print a summary object on stdout")
     p.set_defaults(func=run)
 

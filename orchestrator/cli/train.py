@@ -21,7 +21,7 @@ def register(subparsers) -> None:
                     "configured datasets (--datasets) or one dataset given by --format/--root. Rerunning with "
                     "the same --out resumes exactly from the last checkpoint; the result is OUT/final.pt.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--model", required=True, help="registered model (see `stereo.models.list_models`) or "
+    p.add_argument("--model", required=True, help="registered model (see `orchestrate models list`) or "
                                                   "'package.module:callable'")
     p.add_argument("--model-args", default="{}", metavar="JSON", help="model arguments as a JSON object")
     p.add_argument("--datasets", default=None, metavar="D1,D2",

@@ -1,0 +1,112 @@
+"""`orchestrate config show | check`: the resolved configuration with every node's key, and a full validation
+that starts nothing."""
+from __future__ import annotations
+
+import sys
+
+import yaml
+
+from orchestrator.cli.common import emit_json
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "config", help="print the resolved configuration with node keys, or validate it",
+        description="The configuration the global options name (--config, --results, --set ...), as the "
+                    "commands see it.")
+    actions = parser.add_subparsers(dest="config_action", metavar="ACTION", required=True)
+    show = actions.add_parser(
+        "show", help="the configuration after --set overrides, and the key of every node it plans",
+        description="Print the configuration after --set overrides (YAML), then the nodes of `rank` (and of "
+                    "the mixes, when the store holds a ranking) with their keys. Reads the dataset file lists "
+                    "for the keys; starts nothing.")
+    show.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    check = actions.add_parser(
+        "check", help="validate the configuration, the datasets, the model and the protocol; start nothing",
+        description="Everything `rank` and `mix` check before they start: the configuration's keys and types, "
+                    "every dataset root and file list, the model and training options, the protocol. "
+                    "Exit 0 when all is valid, 2 with the key or file at fault otherwise.")
+    check.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    return {"show": run_show, "check": run_check}[args.config_action](args)
+
+
+def _configured(args):
+    from orchestrator.cli._locate import locate
+    from orchestrator.config import ConfigError
+    located = locate(args)
+    if located.config is None:
+        raise ConfigError(f"no configuration found ({located.searched}); give --config FILE")
+    return located
+
+
+def planned_nodes(located) -> list[dict]:
+    """Name, kind and key of every node `rank` plans, and the mixes' when the store holds a ranking."""
+    from orchestrator.plan import Planner
+    config = located.config
+    planner = Planner(config)
+    plan, _, _ = planner.rank_plan()
+    nodes = list(plan)
+    ranking = _stored_ranking(located)
+    if ranking is not None and ranking.entries:
+        order = [e["dataset"] for e in sorted(ranking.entries, key=lambda e: e["rank"])]
+        mixes, _ = planner.mix_plan(order, len(order), ranking.id)
+        nodes += [n for n in mixes if n.key not in plan.nodes]
+    return [{"name": n.name, "kind": n.kind, "key": n.key} for n in nodes]
+
+
+def _stored_ranking(located):
+    from stereo.errors import StereoError
+    try:
+        store = located.open_store()
+    except StereoError:
+        return None
+    try:
+        exp = store.experiment(located.experiment)
+        return store.ranking(exp.id) if exp else None
+    finally:
+        store.close()
+
+
+def run_show(args) -> int:
+    from stereo.errors import StereoError
+    located = _configured(args)
+    config = located.config
+    try:
+        nodes, why = planned_nodes(located), None
+    except StereoError as exc:      # the keys need the datasets' file lists
+        nodes, why = [], str(exc)
+    if args.json:
+        emit_json({"config": dict(config.raw), "path": str(config.path), "store": located.store_url,
+                   "nodes": nodes, "keys_unavailable": why})
+        return 0
+    print(f"# {config.path} (store {located.store_url})")
+    sys.stdout.write(yaml.safe_dump(dict(config.raw), sort_keys=False, allow_unicode=True))
+    if why:
+        print(f"# node keys unavailable: {why}")
+        return 0
+    print("# nodes and their keys")
+    width = max(len(n["name"]) for n in nodes)
+    for n in nodes:
+        print(f"#   {n['name']:<{width}}  {n['key']}")
+    return 0
+
+
+def run_check(args) -> int:
+    from orchestrator.plan import check_runnable
+    located = _configured(args)
+    config = located.config
+    config.check_roots()
+    check_runnable(config)
+    nodes = planned_nodes(located)
+    outcome = {"config": str(config.path), "experiment": config.name, "ok": True,
+               "datasets": len(config.all_datasets()), "nodes": len(nodes)}
+    if args.json:
+        emit_json(outcome)
+    else:
+        print(f"{config.path}: ok (experiment {config.name!r}, {outcome['datasets']} datasets, "
+              f"{outcome['nodes']} nodes planned; nothing started)")
+    return 0
