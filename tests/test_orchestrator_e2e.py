@@ -74,8 +74,8 @@ def test_rank_mix_export_twice_second_run_trains_nothing(tmp_path, capsys):
     assert _attempt_lines(tmp_path) == attempts                  # nothing ran again
     assert _values(_export(cfg, capsys)) == _values(first)
     csv = (capsys.readouterr(), main(["--config", str(cfg), "export"]), capsys.readouterr().out)[2]
-    assert csv.splitlines()[0] == "name,kind,datasets,k,eth3d,middlebury,mean,rank,node"
-    assert len(csv.splitlines()) == 6
+    assert csv.splitlines()[0].startswith("name,kind,datasets,k,rank,mean,node,benchmark,dataset,protocol,headline")
+    assert len(csv.splitlines()) == 1 + 5 * 2                  # a line per result row and benchmark
     assert main(["--config", str(cfg), "status", "--json"]) == 0
     status = json.loads(capsys.readouterr().out)
     assert status["counts"] == {"done": 15}

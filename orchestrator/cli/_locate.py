@@ -5,7 +5,8 @@ The configuration is --config when given. Otherwise the candidates are RESULTS/d
 RESULTS is --results, else results/), experiments.yaml in the working folder, and demo.yaml in the working folder
 when that folder is itself a results folder (it holds experiments.db). With several candidates the one whose
 experiment the store holds (the most recently updated) wins; with none stored, the first of that list. Without any configuration file the store alone is read (--store URL, else
-$STEREO_STORE_URL, else RESULTS/experiments.db) and its most recent experiment is the one shown.
+$STEREO_STORE_URL, else RESULTS/experiments.db) and its most recent experiment is the one shown; so is --store URL
+alone when no configuration's experiment is in that store.
 """
 from __future__ import annotations
 
@@ -85,18 +86,22 @@ def locate(args) -> Located:
     configs = [_load(args, p) for p in paths]
     if not configs:
         results = Path(getattr(args, "results", None) or "results")
-        url = (getattr(args, "store", None) or os.environ.get(STORE_URL_ENV)
-           or f"sqlite:///{(results / 'experiments.db').resolve()}")
-        return Located(None, url, None, results,
-                       f"no --config, no {results / DEMO_CONFIG} and no {DEFAULT_CONFIG} here: read the store alone")
-    chosen = configs[0]
-    if len(configs) > 1:
-        stored = [(exp.updated_at, i) for i, c in enumerate(configs) if (exp := _stored(c)) is not None]
-        if stored:
-            chosen = configs[max(stored)[1]]
+        return _store_alone(args, f"no --config, no {results / DEMO_CONFIG} and no {DEFAULT_CONFIG} here: read "
+                                  "the store alone")
+    stored = [(exp.updated_at, i) for i, c in enumerate(configs) if (exp := _stored(c)) is not None]
+    if not stored and getattr(args, "store", None) and not getattr(args, "config", None):
+        return _store_alone(args, "no configuration's experiment is in the --store given: read the store alone")
+    chosen = configs[max(stored)[1]] if stored else configs[0]
     searched = f"looked for {chosen.name!r} of {chosen.path}" + (
         f" among {', '.join(str(p) for p in paths)}" if len(paths) > 1 else "")
     return Located(chosen, chosen.store, chosen.name, chosen.results_dir, searched)
+
+
+def _store_alone(args, searched: str) -> Located:
+    results = Path(getattr(args, "results", None) or "results")
+    url = (getattr(args, "store", None) or os.environ.get(STORE_URL_ENV)
+           or f"sqlite:///{(results / 'experiments.db').resolve()}")
+    return Located(None, url, None, results, searched)
 
 
 def _stored(config: ExperimentConfig):

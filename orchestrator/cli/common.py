@@ -8,8 +8,8 @@ from typing import Any, Iterable
 from tqdm import tqdm
 
 
-def emit_json(obj: Any) -> None:
-    """Write exactly one JSON object on stdout (NaN/inf become null: JSON has neither)."""
+def json_text(obj: Any, indent: int | None = None) -> str:
+    """`obj` as JSON text with NaN/inf as null (JSON has neither)."""
     def clean(v):
         if isinstance(v, float) and (v != v or v in (float("inf"), float("-inf"))):
             return None
@@ -19,7 +19,12 @@ def emit_json(obj: Any) -> None:
             return [clean(x) for x in v]
         return v
     from orchestrator.secrets import redact
-    sys.stdout.write(redact(json.dumps(clean(obj))) + "\n")   # no store password, whatever field carries it
+    return redact(json.dumps(clean(obj), indent=indent))   # no store password, whatever field carries it
+
+
+def emit_json(obj: Any) -> None:
+    """Write exactly one JSON object on stdout."""
+    sys.stdout.write(json_text(obj) + "\n")
     sys.stdout.flush()
 
 

@@ -1,62 +1,119 @@
-"""`orchestrate export`: every measured and imported result of the experiment as one flat table (CSV or JSON).
+"""`orchestrate export`: every measured and imported result of the experiment, every metric of every evaluation.
 
-JSON shape: {"experiment", "protocol", "benchmarks": [ids], "rows": [{"name", "kind", "datasets", "k", "metrics":
-{benchmark: value}, "mean", "rank", "node"}]}; kind is baseline | single | mix | custom | imported.
+Tables (csv, parquet): one line per result row and benchmark: name, kind, datasets ('+'-joined), k, rank, mean
+(of the headline values), node, benchmark, dataset, protocol, headline (the metric name), value (its value),
+n_images, then one column per metric (bad1, bad2, bad3, d1, epe, ...). `--per-image`: one line per image of each
+evaluation (name, kind, datasets, k, node, benchmark, dataset, protocol, image, valid_pixels, metric columns).
+Numbers are written at full precision (rounding is for display only).
+
+JSON (--format json, or --json on stdout): {"experiment", "protocol", "benchmarks": [ids], "rows": [{"name",
+"kind", "datasets", "k", "metrics": {benchmark: headline value}, "mean", "rank", "node", "evaluations":
+{benchmark: {"dataset", "protocol", "metric", "value", "metrics": {name: value}, "n_images"}}}]}; kind is
+baseline | single | mix | custom | imported. With --per-image the object is {"experiment", "images": [lines]}.
 """
 from __future__ import annotations
 
+import argparse
+import json
 import sys
+from pathlib import Path
 
-
-from orchestrator.cli.common import emit_json
+from orchestrator.cli.common import emit_json, json_text
+from stereo.errors import StereoError
 
 _ORDER = {"baseline": 0, "single": 1, "mix": 2, "custom": 3, "imported": 4}
+FORMATS = ("csv", "json", "parquet")
+ROW_COLUMNS = ["name", "kind", "datasets", "k", "rank", "mean", "node"]
+EVAL_COLUMNS = ["benchmark", "dataset", "protocol", "headline", "value", "n_images"]
+IMAGE_COLUMNS = ["name", "kind", "datasets", "k", "node", "benchmark", "dataset", "protocol", "image", "valid_pixels"]
+EPILOG = """\
+Read back with pandas:
+  orchestrate export --out results.csv              pandas.read_csv("results.csv")
+  orchestrate export --format parquet --out r.parquet   pandas.read_parquet("r.parquet")   (needs pyarrow)
+  orchestrate export --format json --out r.json     pandas.json_normalize(json.load(open("r.json"))["rows"])
+  orchestrate export --per-image --out images.csv   pandas.read_csv("images.csv")
+
+A headline table (one line per result, one column per benchmark):
+  df.pivot_table(index="name", columns="benchmark", values="value")
+"""
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "export", help="every stored result as one flat table",
-        description="Print every measured row (baseline, single-dataset fine-tunes in rank order, mixes, custom "
-                    "runs) and every imported row of the experiment: headline metric per benchmark, mean, rank "
-                    "and node key. Reads the store only.")
-    p.add_argument("--format", choices=["csv", "json"], default="csv", help="output format (default: csv)")
-    p.add_argument("--out", default=None, help="write to this file instead of stdout")
+        "export", help="every stored result with every metric, as one flat table (csv, json, parquet)",
+        description="Every measured row (baseline, single-dataset fine-tunes in rank order, mixes, custom runs) "
+                    "and every imported row of the experiment, with every metric of every evaluation, its "
+                    "protocol and headline metric; --per-image for the per-image metrics. Reads the store only.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="file format (default: from the --out suffix, else csv)")
+    p.add_argument("--out", default=None, metavar="FILE", help="write to FILE instead of stdout")
+    p.add_argument("--per-image", action="store_true", help="one line per image of every evaluation")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout (same as --format json)")
     p.set_defaults(func=run)
 
 
 def export_table(store, experiment, current=None) -> dict:
     """The export object (see the module docstring) for one stored experiment; with `current`
-    (`orchestrator.results.current_results`) the measured rows are the current configuration's plan."""
+    (`orchestrator.results.current_results`) the measured rows are the current configuration's plan, with the
+    headline by the configured metric, and custom runs are added from the experiment's links."""
     from orchestrator.plan import MODEL_ROLES
     from orchestrator.ranking import mean_of
     benchmarks = list(experiment.benchmarks)
-    values: dict[str, dict[str, float | None]] = {}
-    for model_key, benchmark, value in store.evaluation_values(experiment.id):
-        values.setdefault(model_key, {})[benchmark] = value
+    evaluations = experiment_evaluations(store, experiment)
+    rows = []
+    if current is not None:
+        nodes = current.model_nodes()
+        for row in current.model_rows():
+            stored = current.model_evaluations(nodes[row["node"]])
+            row["evaluations"] = {b: _evaluation(ev, metric=_configured_metric(current.config, b),
+                                                 value=row["metrics"].get(b)) for b, ev in stored.items()}
+            rows.append(row)
     ranking = store.ranking(experiment.id, source="measured")
     ranks = {(e["dataset"], e.get("node")): e["rank"] for e in (ranking.entries if ranking else [])}
-    rows = current.model_rows() if current is not None else []
-    roles = ("custom",) if current is not None else MODEL_ROLES
-    for key, role, label, datasets, k, state in store.model_links(experiment.id, roles):
-        metrics = {b: values.get(key, {}).get(b) for b in benchmarks}
+    for key, role, label, datasets, k, state in store.model_links(experiment.id,
+                                                                   ("custom",) if current else MODEL_ROLES):
+        evals = {b: _evaluation(ev) for b, ev in evaluations.get(key, {}).items()}
+        metrics = {b: evals[b]["value"] if b in evals else None for b in benchmarks}
         rank = ranks.get((datasets[0], key)) if role == "single" and datasets else None
         rows.append({"name": label, "kind": role, "datasets": list(datasets), "k": k, "metrics": metrics,
-                     "mean": mean_of(metrics, benchmarks), "rank": rank, "node": key, "state": state})
+                     "mean": mean_of(metrics, benchmarks), "rank": rank, "node": key, "evaluations": evals})
     rows.sort(key=lambda r: (_ORDER[r["kind"]], r["rank"] if r["rank"] is not None else 10 ** 9, r["k"] or 0,
                              r["name"]))
-    aliases = _benchmark_aliases(experiment)
-    for row in store.imported():
-        metrics = {b: None for b in benchmarks}
-        for name, value in (row.metrics or {}).items():
-            b = aliases.get(name.lower())
-            if b is not None:
-                metrics[b] = value
-        rows.append({"name": row.name, "kind": "imported", "datasets": list(row.datasets), "k": None,
-                     "metrics": metrics, "mean": mean_of(metrics, benchmarks), "rank": None, "node": None,
-                     "imported_kind": row.kind, "source": row.source})
-    for r in rows:
-        r.pop("state", None)
-    return {"experiment": experiment.name, "protocol": experiment.protocol, "benchmarks": benchmarks, "rows": rows}
+def experiment_evaluations(store, experiment) -> dict[str, dict]:
+    """{model key: {benchmark: Evaluation}} of the experiment's done evaluation nodes."""
+    mine = {link.node_key for link in store.links(experiment.id)}
+    out: dict[str, dict] = {}
+    for ev in store.evaluations():
+        if ev.node_key in mine and ev.benchmark in experiment.benchmarks:
+            out.setdefault(ev.model_key, {})[ev.benchmark] = ev
+    return out
+
+
+def _evaluation(ev, metric: str | None = None, value: float | None = None) -> dict:
+    """A stored evaluation as plain data; `metric`/`value`: the headline by the configured metric."""
+    return {"dataset": ev.dataset, "protocol": ev.protocol, "metric": metric or ev.metric,
+            "value": ev.value if metric is None else value, "metrics": dict(ev.metrics or {}),
+            "n_images": ev.n_images, "id": ev.id}
+
+
+def _configured_metric(config, benchmark: str) -> str | None:
+    return next((b.metric for b in config.benchmarks if b.benchmark == benchmark), None)
+
+
+def _headline_metrics(experiment) -> dict[str, str]:
+    """The headline metric name of each benchmark: the configured one, else the protocol's."""
+    out = {}
+    try:
+        from stereo.protocols import get_protocol
+        protocol = get_protocol(experiment.protocol)
+        out = {b: protocol.headline(b) for b in experiment.benchmarks}
+    except (StereoError, KeyError, ValueError):
+        pass
+    for entry in (experiment.config or {}).get("benchmarks") or []:
+        if isinstance(entry, dict) and entry.get("benchmark") in experiment.benchmarks and entry.get("metric"):
+            out[entry["benchmark"]] = entry["metric"]
+    return out
 
 
 def _benchmark_aliases(experiment) -> dict[str, str]:
@@ -71,21 +128,64 @@ def _benchmark_aliases(experiment) -> dict[str, str]:
 
 
 def to_frame(table: dict):
-    """The export as a pandas DataFrame (one row per result, one column per benchmark)."""
+    """One line per result row and benchmark, every metric a column (see the module docstring)."""
     import pandas as pd
-    records = []
+    records, metric_names = [], set()
     for r in table["rows"]:
-        rec = {"name": r["name"], "kind": r["kind"], "datasets": "+".join(r["datasets"]), "k": r["k"]}
-        rec.update({b: r["metrics"].get(b) for b in table["benchmarks"]})
-        rec.update({"mean": r["mean"], "rank": r["rank"], "node": r["node"]})
-        records.append(rec)
-    columns = ["name", "kind", "datasets", "k", *table["benchmarks"], "mean", "rank", "node"]
+        head = {"name": r["name"], "kind": r["kind"], "datasets": "+".join(r["datasets"]), "k": r["k"],
+                "rank": r["rank"], "mean": r["mean"], "node": r["node"]}
+        for b in table["benchmarks"]:
+            ev = r["evaluations"].get(b) or {}
+            metric_names.update(ev.get("metrics") or {})
+            records.append({**head, "benchmark": b, "dataset": ev.get("dataset"), "protocol": ev.get("protocol"),
+                            "headline": ev.get("metric"), "value": ev.get("value"), "n_images": ev.get("n_images"),
+                            **(ev.get("metrics") or {})})
+    columns = ROW_COLUMNS + EVAL_COLUMNS + sorted(metric_names)
     frame = pd.DataFrame.from_records(records, columns=columns)
-    return frame.astype({"k": "Int64", "rank": "Int64"})
+    return frame.astype({"k": "Int64", "rank": "Int64", "n_images": "Int64", "mean": "float64",
+                         "value": "float64", **{m: "float64" for m in metric_names}})
+
+
+def per_image_frame(store, table: dict):
+    """One line per image of every measured evaluation, every per-image metric a column."""
+    import pandas as pd
+    records, metric_names = [], set()
+    for r in table["rows"]:
+        for b, ev in r["evaluations"].items():
+            if ev.get("id") is None:
+                continue
+            for im in store.image_metrics(ev["id"]):
+                metric_names.update(im.metrics or {})
+                records.append({"name": r["name"], "kind": r["kind"], "datasets": "+".join(r["datasets"]),
+                                "k": r["k"], "node": r["node"], "benchmark": b, "dataset": ev["dataset"],
+                                "protocol": ev["protocol"], "image": im.image, "valid_pixels": im.valid_pixels,
+                                **(im.metrics or {})})
+    frame = pd.DataFrame.from_records(records, columns=IMAGE_COLUMNS + sorted(metric_names))
+    return frame.astype({"k": "Int64", "valid_pixels": "Int64", **{m: "float64" for m in metric_names}})
+
+
+def output_format(args) -> str:
+    """--json, else --format, else the --out suffix, else csv."""
+    if args.json:
+        if args.format not in (None, "json") or args.out:
+            raise StereoError("--json prints one JSON object on stdout; for a file use --format and --out")
+        return "json"
+    if args.format:
+        return args.format
+    suffix = Path(args.out).suffix.lower().lstrip(".") if args.out else ""
+    return suffix if suffix in FORMATS else "csv"
 
 
 def run(args) -> int:
     from orchestrator.cli._locate import locate
+    fmt = output_format(args)
+    if fmt == "parquet":
+        if not args.out:
+            raise StereoError("--format parquet writes a binary file: give --out FILE.parquet")
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            raise StereoError("--format parquet needs pyarrow: pip install -e '.[parquet]'") from None
     located = locate(args)
     store = located.open_store()
     try:
@@ -95,21 +195,27 @@ def run(args) -> int:
             from orchestrator.results import current_results_here
             current = current_results_here(store, located.config, experiment.id, "export")
         table = export_table(store, experiment, current)
+        images = per_image_frame(store, table) if args.per_image else None
     finally:
         store.close()
-    if args.format == "json":
+    for r in table["rows"]:
+        for ev in r["evaluations"].values():
+            ev.pop("id", None)
+    if fmt == "json":
+        obj = table if images is None else {"experiment": table["experiment"],
+                                            "images": json.loads(images.to_json(orient="records"))}
         if args.out:
-            import json
-            with open(args.out, "w") as fh:
-                json.dump(table, fh, indent=1)
+            Path(args.out).write_text(json_text(obj, indent=1) + "\n")
         else:
-            emit_json(table)
+            emit_json(obj)
         return 0
-    frame = to_frame(table)
-    text = frame.to_csv(index=False)
-    if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(text)
+    frame = images if images is not None else to_frame(table)
+    if fmt == "parquet":
+        frame.to_parquet(args.out, index=False)
+    elif args.out:
+        frame.to_csv(args.out, index=False)
     else:
-        sys.stdout.write(text)
+        sys.stdout.write(frame.to_csv(index=False))
+    if args.out:
+        print(f"exported {len(frame)} lines of {table['experiment']!r} to {args.out} ({fmt})", file=sys.stderr)
     return 0

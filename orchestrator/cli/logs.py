@@ -1,22 +1,37 @@
-"""`orchestrate logs NODE`: a node's job log (and training log, result) from its run folder."""
+"""`orchestrate logs NODE`: a node's training log (iteration, loss, lr, it/s, ETA) from its run folder's
+log.jsonl, the same for local and Slurm runs; --job for the job's own output (job.log); -f follows."""
 from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 
 from stereo.errors import StereoError
 
+TRAIN_LOG = "log.jsonl"
+EPILOG = """\
+Examples:
+  orchestrate logs finetune:FSD            # the last 20 training log lines of that fine-tune
+  orchestrate logs mix:3 -f                # follow a running training until it ends (Ctrl-C stops)
+  orchestrate logs eval:SF@kitti15 --job   # the job's output (evaluations have no training log)
+"""
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "logs", help="show a node's logs",
-        description="Print the job log of a node (its run folder's job.log), then the last training log line and "
-                    "the stored error. NODE is a key (or a unique prefix) or a node name such as finetune:FSD "
-                    "(see `orchestrate status`).")
+        "logs", help="a node's training log (iteration, loss, lr, it/s), or its job output",
+        description="Print the tail of a node's training log (its run folder's log.jsonl: iteration, loss, "
+                    "learning rate, iterations per second, ETA), or with --job the job's output (job.log); then "
+                    "the stored error. NODE is a key, a unique key prefix or a node name such as finetune:FSD "
+                    "(see `orchestrate status`). Nodes without a training log (evaluations) show their job "
+                    "output.", epilog=EPILOG)
     p.add_argument("node", metavar="NODE", help="node key, key prefix or name")
-    p.add_argument("--tail", type=int, default=200, help="last N lines of the job log (0: all; default 200)")
-    p.add_argument("--train", action="store_true", help="print the training log (log.jsonl) instead")
+    p.add_argument("--tail", type=int, default=20, metavar="N", help="last N lines (0: all)")
+    p.add_argument("-f", "--follow", action="store_true",
+                   help="keep printing new lines while the node runs")
+    p.add_argument("--job", action="store_true", help="the job's output (job.log) instead of the training log")
+    p.add_argument("--json", action="store_true", help="print one JSON object: the node and its log records")
     p.set_defaults(func=run)
 
 
@@ -26,11 +41,33 @@ def find_node(store, experiment_id: int | None, pattern: str):
         mine = {n.key for n in store.nodes(experiment_id=experiment_id)}
         matches = [n for n in matches if n.key in mine] or matches
     if not matches:
-        raise StereoError(f"no node {pattern!r} in the store (see `orchestrate status` for keys and names)")
+        raise StereoError(f"no node {pattern!r} in the store {store.url} (`orchestrate status` lists the keys "
+                          "and names)")
     if len(matches) > 1:
         shown = ", ".join(f"{n.name} [{n.key}]" for n in matches[:8])
         raise StereoError(f"{pattern!r} names {len(matches)} nodes ({shown}); give more of the key")
     return matches[0]
+
+
+HEADER = f"{'iter':>8} {'loss':>10} {'lr':>10} {'it/s':>7} {'ETA':>8}"
+
+
+def format_record(line: str) -> str:
+    """One log.jsonl line as a table row (the raw line when it is not a training record)."""
+    from orchestrator.scheduler import format_seconds
+    try:
+        rec = json.loads(line)
+    except ValueError:
+        return line
+    if not isinstance(rec, dict) or "iter" not in rec:
+        return line
+
+    def num(key: str, fmt: str) -> str:
+        v = rec.get(key)
+        return format(v, fmt) if isinstance(v, (int, float)) else "-"
+    eta = rec.get("eta_s")
+    return (f"{rec['iter']:>8} {num('loss', '.4f'):>10} {num('lr', '.3e'):>10} {num('it_s', '.2f'):>7} "
+            f"{format_seconds(eta) if isinstance(eta, (int, float)) else '-':>8}")
 
 
 def run(args) -> int:
@@ -43,20 +80,73 @@ def run(args) -> int:
     finally:
         store.close()
     run_dir = Path(node.run_dir) if node.run_dir else located.results / "runs" / node.key
-    print(f"# {node.name} [{node.key}] {node.state}, attempts {node.attempts}, run folder {run_dir}", file=sys.stderr)
-    name = "log.jsonl" if args.train else "job.log"
-    path = run_dir / name
-    if path.is_file():
-        lines = path.read_text(errors="replace").splitlines()
-        if args.tail:
-            lines = lines[-args.tail:]
-        sys.stdout.write("".join(line + "\n" for line in lines))
-    else:
-        print(f"# no {name} in {run_dir} (the node has not run here)", file=sys.stderr)
+    training = not args.job and (node.kind in ("pretrain", "finetune", "mix") or (run_dir / TRAIN_LOG).is_file())
+    path = run_dir / (TRAIN_LOG if training else "job.log")
+    print(f"# {node.name} [{node.key}] {node.state}, attempts {node.attempts}: {path}", file=sys.stderr)
+    if args.json:
+        lines = path.read_text(errors="replace").splitlines() if path.is_file() else []
+        records = [json.loads(x) for x in lines if x.strip().startswith("{")] if training else lines
+        from orchestrator.cli.common import emit_json
+        emit_json({"node": node.key, "name": node.name, "state": node.state, "log": str(path),
+                   "records" if training else "lines": records[-args.tail:] if args.tail else records,
+                   "error": node.error})
+        return 0
+    show = format_record if training else (lambda line: line)
+    if training:
+        print(HEADER)
+    offset = _print_tail(path, args.tail, show)
+    if offset is None and not args.follow:
+        what = "training log" if training else "job output"
+        print(f"# no {what} yet at {path} (the node has not run here; `orchestrate status` shows its state)",
+              file=sys.stderr)
+    if args.follow:
+        _follow(located, node.key, path, offset or 0, show)
     if node.error:
         print(f"# error:\n{node.error}", file=sys.stderr)
-    if node.result and node.state == "done" and not args.train:
-        outputs = {k: v for k, v in (node.result.get("outputs") or {}).items() if k != "evaluation"}
-        if outputs:
-            print(f"# outputs: {json.dumps(outputs)}", file=sys.stderr)
     return 0
+
+
+def _print_tail(path: Path, tail: int, show) -> int | None:
+    """Print the last `tail` lines (all with 0); return the byte offset read up to, None without a file."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    end = data.rfind(b"\n") + 1                  # a line still being written is printed when complete
+    lines = data[:end].decode(errors="replace").splitlines()
+    for line in lines[-tail:] if tail else lines:
+        print(show(line))
+    sys.stdout.flush()
+    return end
+
+
+def _follow(located, key: str, path: Path, offset: int, show, poll: float = 1.0) -> None:
+    """Print complete new lines as they arrive until the node is no longer pending or running."""
+    last_check, finished = 0.0, False
+    try:
+        while True:
+            try:
+                with open(path, "rb") as fh:
+                    fh.seek(offset)
+                    chunk = fh.read()
+            except OSError:
+                chunk = b""
+            end = chunk.rfind(b"\n") + 1
+            for line in chunk[:end].decode(errors="replace").splitlines():
+                print(show(line))
+            sys.stdout.flush()
+            offset += end
+            if finished:
+                return
+            if time.monotonic() - last_check > 3 * poll:
+                last_check = time.monotonic()
+                store = located.open_store()
+                try:
+                    finished = store.states([key]).get(key) not in ("pending", "running")
+                finally:
+                    store.close()
+                if finished:
+                    continue            # one more read: the lines written just before the end
+            time.sleep(poll)
+    except KeyboardInterrupt:
+        return
