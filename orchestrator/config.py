@@ -187,6 +187,18 @@ class EvaluationConfig:
 
 
 @dataclass(frozen=True)
+class TrackingConfig:
+    """Where trainings report besides their log.jsonl (runtime-only: never part of a node's key).
+    tensorboard None: on when the tensorboard package is installed. mlflow: {uri, experiment} or None."""
+
+    tensorboard: bool | None = None
+    mlflow: Mapping[str, Any] | None = None
+
+    def to_spec(self) -> dict:
+        return {"tensorboard": self.tensorboard, "mlflow": dict(self.mlflow) if self.mlflow else None}
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """The validated experiment. `models` lists every configured model (`model:` spells a list of one); `model`
     is the first, the ranking model: `rank` fine-tunes it per training dataset, every model gets its baseline
@@ -203,6 +215,7 @@ class ExperimentConfig:
     revision: int | str = 0
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
     store_url: str | None = None
     store_retry_seconds: float = 60.0
     results_dir: Path = Path("results")
@@ -674,7 +687,21 @@ def _store(r: _Reader, store) -> tuple[str | None, float]:
 
 
 _TOP_KEYS = ("experiment", "description", "model", "models", "pretrain", "train", "benchmarks", "schedule", "protocol", "seed",
-             "revision", "executor", "evaluation", "store", "results")
+             "revision", "executor", "evaluation", "store", "results", "tracking")
+
+
+def _tracking(r: _Reader, value, path) -> TrackingConfig:
+    block = r.mapping(value, path, ("tensorboard", "mlflow"))
+    tensorboard = block.get("tensorboard")
+    if tensorboard is not None:
+        r.boolean(tensorboard, path + ("tensorboard",))
+    mlflow = block.get("mlflow")
+    if mlflow is not None:
+        mlflow = r.mapping(mlflow, path + ("mlflow",), ("uri", "experiment"), required=("uri",))
+        mlflow = {k: r.string(v, path + ("mlflow", k)) for k, v in mlflow.items() if v is not None}
+        if mlflow["uri"].startswith("sqlite:///") and not mlflow["uri"].startswith("sqlite:////"):
+            mlflow["uri"] = "sqlite:///" + str(r.path(mlflow["uri"][len("sqlite:///"):], path + ("mlflow", "uri")))
+    return TrackingConfig(tensorboard=tensorboard, mlflow=mlflow)
 
 
 def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir: Path | None = None,
@@ -722,14 +749,15 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
     protocol = r.string(top.get("protocol", "stereo-anything"), ("protocol",))
     benchmarks = _headline_metrics(r, protocol, benchmarks)
     results = top.get("results")
+    tracking = _tracking(r, top.get("tracking"), ("tracking",))
     return ExperimentConfig(
         name=r.string(top["experiment"], ("experiment",)),
         description=r.string(top.get("description") or "", ("description",)),
         model=models[0], models=models, pretrain=pretrain, train=train, benchmarks=benchmarks, schedules=schedules,
         protocol=protocol, seed=r.integer(top.get("seed", 0), ("seed",), minimum=0), revision=revision,
         executor=_executor(r, top.get("executor"), ("executor",)),
-        evaluation=EvaluationConfig(tuple(save), tuple(sorted({float(f) for f in at}))), store_url=store_url,
-        store_retry_seconds=store_retry,
+        evaluation=EvaluationConfig(tuple(save), tuple(sorted({float(f) for f in at}))), tracking=tracking,
+        store_url=store_url, store_retry_seconds=store_retry,
         results_dir=r.path(results, ("results",)) if results else Path("results"),
         path=path, raw=data)
 

@@ -149,6 +149,12 @@ def train_node(spec: dict, run_dir: Path) -> dict:
     if spec.get("resume"):
         continue_from(_input(spec, spec["resume"])["checkpoint"], run_dir)
     schedule["stop_at"] = spec.get("stop_at")
+    tracking = spec.get("tracking") or {}
+    if tracking.get("tensorboard") is not None:
+        schedule["tensorboard"] = tracking["tensorboard"]
+    if tracking.get("mlflow"):
+        schedule["mlflow"] = {**tracking["mlflow"], "key": Path(run_dir).name,
+                              "params": {"datasets": [d.get("name") for d in spec["datasets"]]}}
     config = TrainConfig(model=_model_name(model), model_args=dict(model.get("args") or {}), init=init,
                          seed=int(spec.get("seed", 0)), **schedule)
     result = train(config, dataset, run_dir)
@@ -189,6 +195,10 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
         out["all_pixels"] = list(spec["all_pixels"])
     if save is not None:
         out["predictions"] = {im["name"]: str(save / f"{im['name']}.pfm") for im in out["images"]}
+    mlflow = (spec.get("tracking") or {}).get("mlflow")
+    if mlflow:   # the scores join the MLflow run of the model they belong to
+        from stereo.tracking import log_evaluation
+        log_evaluation(mlflow, spec["model_node"], spec["benchmark"], out.get("mean") or {})
     return {"evaluation": out}
 
 

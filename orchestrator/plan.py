@@ -251,11 +251,19 @@ class Planner:
                 "init": init.key if init else None,
                 "datasets": [d.to_spec() for d in datasets],
                 "synth": {d.name: self.synth_node(d).key for d in datasets if d.synth},
-                "schedule": sched.to_spec(), "seed": cfg.seed}
+                "schedule": sched.to_spec(), "seed": cfg.seed, "tracking": self.tracking(self._tag(name))}
         return PlanNode(key=content_key(inputs), kind=kind, name=self._tag(name), spec=spec, deps=deps, role=role,
                         label=self._tag(label, " "),
                         datasets=[d.name for d in datasets], k=k, ranking_id=ranking_id,
                         cost=float(sched.iters) * sched.batch_size, gpus=cfg.executor.gpus)
+
+    def tracking(self, name: str) -> dict:
+        """The node's tracking settings (spec only, never its key): the MLflow run is named after the node."""
+        spec = self.config.tracking.to_spec()
+        if spec["mlflow"]:
+            spec["mlflow"] = {**spec["mlflow"], "run_name": name,
+                              "experiment": spec["mlflow"].get("experiment") or self.config.name}
+        return spec
 
     def pretrain(self) -> PlanNode:
         cfg = self.config
@@ -316,7 +324,8 @@ class Planner:
             spec = {"kind": "evaluate", "model": self.model.to_spec(), "model_label": self.model.display,
                     "model_node": trained.key, "dataset": b.to_spec(),
                     "benchmark": b.benchmark, "metric": b.metric, "protocol": cfg.protocol,
-                    "save_predictions": at is None and b.benchmark in cfg.evaluation.save_predictions, **step}
+                    "save_predictions": at is None and b.benchmark in cfg.evaluation.save_predictions, **step,
+                    "tracking": self.tracking(model.name)}
             unmasked = self.unmasked(b)
             if unmasked:
                 inputs["all_pixels"] = spec["all_pixels"] = unmasked

@@ -38,6 +38,7 @@ from stereo.models import canonical_name, create_model, load_checkpoint, load_in
 from stereo.models.checkpoint import atomic_torch_save, model_state
 from stereo.models.loss import sequence_loss
 from stereo.superpixels import LABEL_KEY as SUPERPIXELS, AddSuperpixels
+from stereo.tracking import open_trackers
 from stereo.transforms import Compose, collate
 
 LAST, FINAL, LOG = "last.pt", "final.pt", "log.jsonl"
@@ -80,14 +81,15 @@ class TrainConfig:
     checkpoint_every: int = 1000               # 0: only the final checkpoint
     log_every: int = 50
     workers: int = 2
-    tensorboard: bool = False                  # also write TensorBoard events to out_dir/tb (needs tensorboard)
+    tensorboard: bool | None = None            # TensorBoard scalars in out_dir/tb; None: when tensorboard is installed
+    mlflow: dict | None = None                 # an MLflow run (stereo.tracking.MlflowTracker settings: uri, ...)
     device: str | None = None                  # default: cuda:LOCAL_RANK when available, else cpu
     keep_at: tuple[int, ...] = ()              # iterations whose checkpoint is kept as iter_<n>.pt
     stop_at: int | None = None                 # pause after this iteration (iter_<n>.pt); a rerun continues
 
     # fields that do not change the result (may differ when resuming): stopping at an iteration and continuing
     # later is the same run, with the OneCycle schedule over the full `iters`
-    RUNTIME_FIELDS = ("checkpoint_every", "log_every", "workers", "tensorboard", "device", "compile", "keep_at",
+    RUNTIME_FIELDS = ("checkpoint_every", "log_every", "workers", "tensorboard", "mlflow", "device", "compile", "keep_at",
                       "stop_at")
 
     def __post_init__(self):
@@ -334,16 +336,6 @@ class JsonLog:
                 fh.write(json.dumps(record) + "\n")
 
 
-def _tensorboard(out_dir: Path, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise TrainingError("tensorboard=True needs the tensorboard package (pip install '.[tensorboard]')") from None
-    return SummaryWriter(str(out_dir / "tb"))
-
-
 # --- the loop -----------------------------------------------------------------------------------------------
 
 def train(config: TrainConfig, dataset, out_dir, progress: Callable[[int, int, float], None] | None = None,
@@ -440,7 +432,9 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     log = JsonLog(out_dir / LOG, start, info.is_main)
-    board = _tensorboard(out_dir, config.tensorboard and info.is_main)
+    trackers = (open_trackers(out_dir, tensorboard=config.tensorboard, mlflow=config.mlflow,
+                              params={k: v for k, v in _plain(config.to_dict()).items() if k != "mlflow"})
+                if info.is_main else [])
     autocast = (torch.autocast("cuda", dtype=AMP_DTYPES[config.amp]) if config.amp else nullcontext())
 
     def save(path: Path, iteration: int) -> None:
@@ -482,9 +476,8 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
                 record = {"iter": done, "loss": mean_loss, "lr": lr, "it_s": it_s,
                           "eta_s": (config.iters - done) / it_s, "time": time.time()}
                 log.write(record)
-                if board is not None:
-                    board.add_scalar("loss", mean_loss, done)
-                    board.add_scalar("lr", record["lr"], done)
+                for tracker in trackers:
+                    tracker.log(record, done)
                 window_start, window_iters = now, 0
             if config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.iters:
                 save(out_dir / LAST, done)
@@ -492,17 +485,20 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
                 save(kept_checkpoint(out_dir, done), done)
             if progress is not None and info.is_main:
                 progress(done, config.iters, mean_loss)
-    finally:
-        if board is not None:
-            board.close()
-    if done < config.iters:  # paused at stop_at: the kept checkpoint, and last.pt for the continuation
-        kept = kept_checkpoint(out_dir, done)
-        save(kept, done)
-        save(out_dir / LAST, done)
-        distributed.barrier(info)
-        return TrainResult(kept, done, last_loss, seconds)
-    save(out_dir / FINAL, done)
-    if done in config.keep_at:
-        save(kept_checkpoint(out_dir, done), done)
+        if done < config.iters:  # paused at stop_at: the kept checkpoint, and last.pt for the continuation
+            kept = kept_checkpoint(out_dir, done)
+            save(kept, done)
+            save(out_dir / LAST, done)
+        else:
+            kept = out_dir / FINAL
+            save(kept, done)
+            if done in config.keep_at:
+                save(kept_checkpoint(out_dir, done), done)
+    except BaseException:
+        for tracker in trackers:
+            tracker.finish({"ok": False, "final_loss": last_loss})
+        raise
+    for tracker in trackers:
+        tracker.finish({"ok": True, "final_loss": last_loss, "train_seconds": seconds, "checkpoint": kept})
     distributed.barrier(info)
-    return TrainResult(out_dir / FINAL, done, last_loss, seconds)
+    return TrainResult(kept, done, last_loss, seconds)

@@ -20,7 +20,8 @@ from test_pseudo_orchestrated import experiment_with_pseudo_source
 
 TRAININGS = {"pretrain", "finetune", "mix"}
 BELOW_PRETRAIN = {"pretrain", "finetune", "mix", "evaluate"}
-RUNTIME = ("workers=3", "log_every=7", "tensorboard=true", "device=cpu", "compile=true", "keep_at=[1]", "stop_at=1")
+RUNTIME = ("workers=3", "log_every=7", "tensorboard=true", "device=cpu", "compile=true", "keep_at=[1]", "stop_at=1",
+           "mlflow={uri: 'sqlite:///mlflow.db'}")
 # plans are made with evaluations at half the schedule, so that segments (orchestrator.segments) are planned: a
 # segment is keyed by its model node and iteration, so its keys change exactly with its fine-tune's or mix's
 AT = "evaluation.at=[0.5, 1.0]"
@@ -59,6 +60,7 @@ TABLE = [
     ("evaluation.save_predictions", ["evaluation.save_predictions=true"], set()),
     ("evaluation.at", ["evaluation.at=[]"], {"segment", "evaluate"}),  # no fine-tune or mix key changes
     ("results", ["results=elsewhere"], set()),
+    ("tracking", ["tracking={tensorboard: false, mlflow: {uri: 'sqlite:///mlflow.db', experiment: x}}"], set()),
 ]
 
 

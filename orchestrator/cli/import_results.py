@@ -19,8 +19,10 @@ Example:
   PSMNet,method,,30.51,32.15,33.53,18.02
 
 A malformed line rejects the whole file (its line number is given) and nothing is imported. Importing the same
-file again changes nothing. Imported rows are ranked in the report's single-dataset table beside measured ones;
-`mix` plans from measured runs only unless asked otherwise.
+file again changes nothing. Without a stored experiment, the configuration's (--config, RESULTS/demo.yaml or
+experiments.yaml) is recorded first, so that `report` renders imported rows alone with its labels and metadata.
+Imported rows are ranked in the report's single-dataset table beside measured ones; `mix` plans from measured
+runs only unless asked otherwise.
 """
 
 
@@ -63,11 +65,16 @@ def _vocabulary(store, experiment: str | None) -> tuple[list[str] | None, dict[s
 
 
 def run(args) -> int:
-    from orchestrator.cli.report import store_from_args
+    from orchestrator.cli._locate import locate
     from orchestrator.report.imported import read_results_csv
+    from orchestrator.scheduler import register_experiment
 
-    store, configured, _ = store_from_args(args, create=True)
+    located = locate(args)
+    store = located.open_store(create=True)
     try:
+        configured = located.experiment
+        if located.config is not None and store.experiment(configured) is None and args.experiment in (None, configured):
+            register_experiment(store, located.config)    # labels and metadata for a report of imported rows alone
         experiment = args.experiment or (configured if configured and store.experiment(configured) else None)
         benchmarks, labels, names = _vocabulary(store, experiment)
         rows = read_results_csv(args.file, source=args.source, benchmarks=benchmarks, labels=labels,

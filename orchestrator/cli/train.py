@@ -20,7 +20,7 @@ def register(subparsers) -> None:
         description="Train one stereo model with the paper's recipe (AdamW, OneCycle, clipping, augmentation) on "
                     "configured datasets (--datasets) or one dataset given by --format/--root. Rerunning with "
                     "the same --out resumes exactly from the last checkpoint; the result is OUT/final.pt.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        )
     p.add_argument("--model", required=True, help="registered model (see `orchestrate models list`) or "
                                                   "'package.module:callable'")
     p.add_argument("--model-args", default="{}", metavar="JSON", help="model arguments as a JSON object")
@@ -44,7 +44,10 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=2, help="data loader worker processes")
     p.add_argument("--amp", choices=["bf16", "fp16"], default=None, help="mixed precision (CUDA only)")
     p.add_argument("--log-every", type=int, default=50, metavar="N", help="write a log.jsonl line every N iterations")
-    p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard events to OUT/tb")
+    p.add_argument("--tensorboard", action=argparse.BooleanOptionalAction, default=None,
+                   help="TensorBoard scalars (loss, lr, it/s) in OUT/tb (default: on when tensorboard is installed)")
+    p.add_argument("--mlflow", default=None, metavar="URI",
+                   help="also log the run to MLflow at this tracking URI, e.g. sqlite:///mlflow.db")
     p.add_argument("--compile", action="store_true", help="torch.compile the model")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=run)
@@ -105,6 +108,7 @@ def run(args) -> int:
                          init=args.init, amp=args.amp, checkpoint_every=args.checkpoint_every,
                          clip_mode=args.clip, **_clip_threshold(args),
                          workers=args.workers, log_every=args.log_every, tensorboard=args.tensorboard,
+                         mlflow={"uri": args.mlflow} if args.mlflow else None,
                          compile=args.compile)
     config.validate()
     _check_model(config)
