@@ -55,12 +55,17 @@ def test_typos_get_a_suggestion(capsys):
 
 
 def test_help_texts_state_no_empty_defaults_and_no_python_names():
+    from orchestrator.cli import _parsers
     parser = build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    for name, p in sub.choices.items():
-        text = p.format_help()
-        assert "(default: None)" not in text and "stereo.models" not in text, name
+    helps = {p.prog: p.format_help() for p in _parsers(sub)}
+    assert {"orchestrate status", "orchestrate datasets check", "orchestrate config show"} <= set(helps)
+    for name, text in helps.items():
+        assert "(default: None)" not in text and "(default: False)" not in text, name
+        assert "stereo.models" not in text and "function" not in text, name
         assert "global options (before or after the command)" in text, name
+    json_helps = {a.help for p in _parsers(sub) for a in p._actions if "--json" in a.option_strings}
+    assert all(h.startswith("print one JSON object on stdout") for h in json_helps), json_helps
 
 
 def test_completion_script_and_completing_a_command(tmp_path):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import require
-from orchestrator.report.latex import escape, render_table
+from orchestrator.report.latex import REQUIRED_STY, escape, render_table
 from orchestrator.report.model import DatasetInfo, ResultRow, RowGroup
 from orchestrator.report.render import write_report
 from orchestrator.report.tables import mix_table, single_table, strategy_table
@@ -111,6 +111,10 @@ def _pdftext(tex_dir) -> str:
 def test_latex_report_compiles_and_holds_the_numbers(tmp_path):
     require(shutil.which("pdflatex") is not None, "pdflatex")
     require(shutil.which("pdftotext") is not None, "pdftotext (poppler-utils)")
+    found = subprocess.run(["kpsewhich", *REQUIRED_STY], capture_output=True, text=True).stdout.split()
+    missing = [sty for sty in REQUIRED_STY if not any(path.endswith("/" + sty) for path in found)]
+    require(not missing, f"TeX files {missing} (apt-get install texlive-latex-recommended texlive-latex-extra "
+                         "texlive-fonts-recommended, as the README says)")
     data = _with_second_model(paper_like_data())
     custom = ResultRow("my_run & 50%", "custom", ["FoundationStereo"], {"kitti12": 7.77})
     data.rows.append(custom)

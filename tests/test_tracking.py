@@ -53,7 +53,7 @@ def test_training_logs_an_mlflow_run(tmp_path):
     assert len(runs) == 1
     run = runs.iloc[0]
     assert run["tags.node_key"] == "abc123" and run["status"] == "FINISHED"
-    assert run["params.model"] == "lightstereo-s" and run["params.iters"] == "3" and run["params.lr"] == "0.001"
+    assert run["params.model"] == config.model and run["params.iters"] == "3" and run["params.lr"] == "0.001"
     assert run["metrics.final_loss"] == pytest.approx(result.final_loss)
     assert run["tags.checkpoint"] == (out / "final.pt").resolve().as_uri()
     history = MlflowClient(uri).get_metric_history(run["run_id"], "loss")

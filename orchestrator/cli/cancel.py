@@ -24,7 +24,7 @@ def register(subparsers) -> None:
                     "local executor are listed as skipped (stop their orchestrator with Ctrl-C).")
     p.add_argument("nodes", nargs="*", metavar="NODE",
                    help="only these nodes: a key prefix, a node name (finetune:FSD) or a kind (default: all running)")
-    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
 
 

@@ -36,7 +36,7 @@ def register(subparsers) -> None:
     actions = parser.add_subparsers(dest="datasets_action", metavar="ACTION", required=True)
     ls = actions.add_parser("list", help="the supported formats, one line each",
                             description="The dataset format ids accepted by --format and the configuration.")
-    ls.add_argument("--json", action="store_true", help="print {format: description} as one JSON object")
+    ls.add_argument("--json", action="store_true", help="print one JSON object on stdout: {format: description}")
     check = actions.add_parser(
         "check", help="discover a dataset, read every sample once, report what is missing or unreadable",
         description="Discovers the samples, checks that every file exists, decodes every sample once and lists "

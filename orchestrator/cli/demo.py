@@ -36,7 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-report", action="store_true", help="skip `report` at the end")
     p.add_argument("--retry-failed", action="store_true", help="run failed nodes again")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    p.add_argument("--json", action="store_true", help="print the outcome as one JSON object on stdout")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout: the outcome")
     p.set_defaults(func=run)
 
 

@@ -28,10 +28,10 @@ EVAL_COLUMNS = ["benchmark", "dataset", "protocol", "headline", "value", "n_imag
 IMAGE_COLUMNS = ["name", "kind", "datasets", "k", "node", "benchmark", "dataset", "protocol", "image", "valid_pixels"]
 EPILOG = """\
 Read back with pandas:
-  orchestrate export --out results.csv              pandas.read_csv("results.csv")
-  orchestrate export --format parquet --out r.parquet   pandas.read_parquet("r.parquet")   (needs pyarrow)
-  orchestrate export --format json --out r.json     pandas.json_normalize(json.load(open("r.json"))["rows"])
-  orchestrate export --per-image --out images.csv   pandas.read_csv("images.csv")
+  orchestrate export --format csv --out results.csv           pandas.read_csv("results.csv")
+  orchestrate export --format parquet --out results.parquet   pandas.read_parquet("results.parquet")
+  orchestrate export --format json --out results.json         pandas.json_normalize(json.load(open("results.json"))["rows"])
+  orchestrate export --per-image --out images.csv             pandas.read_csv("images.csv")
 
 A headline table (one line per result, one column per benchmark):
   df.pivot_table(index="name", columns="benchmark", values="value")

@@ -37,7 +37,7 @@ def register(subparsers) -> None:
     p.add_argument("--experiment", default=None,
                    help="experiment whose benchmarks and dataset labels the columns are checked against "
                         "(default: the most recent one in the store, else the paper's four benchmarks)")
-    p.add_argument("--json", action="store_true", help="print one JSON object: rows read, new, already present")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout: rows read, new, already present")
     p.set_defaults(func=run)
 
 

@@ -31,7 +31,7 @@ def register(subparsers) -> None:
     p.add_argument("-f", "--follow", action="store_true",
                    help="keep printing new lines while the node runs")
     p.add_argument("--job", action="store_true", help="the job's output (job.log) instead of the training log")
-    p.add_argument("--json", action="store_true", help="print one JSON object: the node and its log records")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout: the node and its log records")
     p.set_defaults(func=run)
 
 

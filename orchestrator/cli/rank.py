@@ -16,7 +16,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recompute on purpose: a node key prefix, a node name (finetune:FSD), a kind "
                              "(evaluate) or a row label, with everything that depends on it (repeatable)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
-    parser.add_argument("--json", action="store_true", help="print the outcome as one JSON object on stdout")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout: the outcome")
 
 
 def register(subparsers) -> None:

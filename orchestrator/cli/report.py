@@ -53,7 +53,7 @@ def register(subparsers) -> None:
     p.add_argument("--runs", default=None, metavar="ROW1,ROW2",
                    help="rows shown in the qualitative figure (default: baseline, best single, best mix)")
     p.add_argument("--no-figures", action="store_true", help="tables only")
-    p.add_argument("--json", action="store_true", help="print one JSON object listing the files written")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout: the files written")
     p.set_defaults(func=run)
 
 

@@ -55,7 +55,7 @@ def register(subparsers) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default: 1)")
     p.add_argument("--png-compression", type=int, default=1, metavar="0-9",
                    help="PNG compression level of written images (default: 1: fast, lossless)")
-    p.add_argument("--json", action="store_true", help="print a summary object on stdout")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout: the summary")
     p.set_defaults(func=run)
 
 

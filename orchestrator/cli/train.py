@@ -49,7 +49,7 @@ def register(subparsers) -> None:
     p.add_argument("--mlflow", default=None, metavar="URI",
                    help="also log the run to MLflow at this tracking URI, e.g. sqlite:///mlflow.db")
     p.add_argument("--compile", action="store_true", help="torch.compile the model")
-    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout: the result")
     p.set_defaults(func=run)
 
 

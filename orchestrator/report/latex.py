@@ -1,16 +1,18 @@
 """LaTeX spelling of a `Table` (booktabs rules, alternating grey rows, OliveGreen/red, \\checkmark) and the
 standalone document that includes every table and figure.
 
-The document needs only booktabs, xcolor (dvipsnames), colortbl, amssymb, graphicx and geometry; Latin Modern
-(T1) is used when installed (Debian: lmodern, only recommended by TeX Live), Computer Modern otherwise.
-Glyph-to-Unicode maps are switched on so that the PDF's text (pdftotext, copy and paste) keeps the numbers,
-dashes and ligatures."""
+The document needs only the packages of `REQUIRED_STY` (Debian/Ubuntu: texlive-latex-recommended,
+texlive-latex-extra, texlive-fonts-recommended); Latin Modern (T1) is used when installed (Debian: lmodern, only
+recommended by TeX Live), Computer Modern otherwise, where `\_` is the typewriter font's underscore glyph (the
+OT1 default draws a rule, which a PDF's text would lose). Glyph-to-Unicode maps are switched on so that the
+PDF's text (pdftotext, copy and paste) keeps the numbers, dashes and ligatures."""
 from __future__ import annotations
 
 from orchestrator.report.table import MISSING, Cell, Table
 
 PREAMBLE = r"""\documentclass{article}
-\IfFileExists{lmodern.sty}{\usepackage[T1]{fontenc}\usepackage{lmodern}}{}
+\IfFileExists{lmodern.sty}{\usepackage[T1]{fontenc}\usepackage{lmodern}}%
+  {\DeclareRobustCommand{\_}{{\fontfamily{cmtt}\selectfont\char95}}}
 \usepackage[utf8]{inputenc}
 \ifdefined\pdfgentounicode\input{glyphtounicode}\pdfgentounicode=1\fi
 \usepackage[margin=2cm]{geometry}
@@ -20,6 +22,9 @@ PREAMBLE = r"""\documentclass{article}
 \usepackage{amssymb}
 \usepackage{graphicx}
 """
+#: The LaTeX packages the standalone document loads (checked by the test that compiles it).
+REQUIRED_STY = ("inputenc.sty", "geometry.sty", "booktabs.sty", "xcolor.sty", "colortbl.sty", "amssymb.sty",
+                "graphicx.sty", "glyphtounicode.tex")
 
 _SYMBOLS = {
     "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
