@@ -37,7 +37,7 @@ def register(subparsers) -> None:
                             description="Every registered model with its parameter count (default arguments), "
                                         "description and the checkpoint layouts it loads.",
                             epilog=LAYOUT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ls.add_argument("--json", action="store_true", help="print one JSON object {models: [...]} on stdout")
+    ls.add_argument("--json", action="store_true", help="print one JSON object on stdout: {models: [...]}")
     imp = actions.add_parser(
         "import-checkpoint", help="convert a checkpoint (any layout) into our format, with provenance",
         description="Loads SRC strictly into the model you name (--model), then writes DST in the project's "
