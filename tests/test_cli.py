@@ -230,3 +230,13 @@ def test_logs_prints_the_training_log_and_follows_a_running_node(demo_folder):
     finally:
         follow.kill()
     assert [line.split()[0] for line in out.splitlines()[1:]] == ["5", "6"]
+
+
+def test_config_show_never_prints_a_store_password(demo_folder, capsys):
+    cfg = demo_folder / "experiments.yaml"
+    data = yaml.safe_load(cfg.read_text())
+    data["store"] = {"url": "postgresql+psycopg://me:s3cret@db.example/stereo"}
+    cfg.write_text(yaml.safe_dump(data))
+    for extra in ([], ["--json"]):
+        code, out, _ = _run(capsys, "--config", str(cfg), "config", "show", *extra)
+        assert "s3cret" not in out and "db.example/stereo" in out

@@ -71,6 +71,18 @@ def _stored_ranking(located):
         store.close()
 
 
+def _shown(raw) -> dict:
+    """The configuration as data, a store password masked."""
+    from orchestrator.secrets import mask_url
+    data = dict(raw)
+    store = data.get("store")
+    if isinstance(store, str):
+        data["store"] = mask_url(store)
+    elif isinstance(store, dict) and isinstance(store.get("url"), str):
+        data["store"] = {**store, "url": mask_url(store["url"])}
+    return data
+
+
 def run_show(args) -> int:
     from stereo.errors import StereoError
     located = _configured(args)
@@ -80,11 +92,11 @@ def run_show(args) -> int:
     except StereoError as exc:      # the keys need the datasets' file lists
         nodes, why = [], str(exc)
     if args.json:
-        emit_json({"config": dict(config.raw), "path": str(config.path), "store": located.store_url,
+        emit_json({"config": _shown(config.raw), "path": str(config.path), "store": located.store_display,
                    "nodes": nodes, "keys_unavailable": why})
         return 0
-    print(f"# {config.path} (store {located.store_url})")
-    sys.stdout.write(yaml.safe_dump(dict(config.raw), sort_keys=False, allow_unicode=True))
+    print(f"# {config.path} (store {located.store_display})")
+    sys.stdout.write(yaml.safe_dump(_shown(config.raw), sort_keys=False, allow_unicode=True))
     if why:
         print(f"# node keys unavailable: {why}")
         return 0
