@@ -155,9 +155,10 @@ def test_nothing_here_names_what_it_looked_for_and_the_command_that_makes_it(tmp
     assert done.returncode == 2
     assert "experiments.db" in done.stderr and "orchestrate rank" in done.stderr
     Store(f"sqlite:///{(tmp_path / 'results' / 'experiments.db').resolve()}").close()   # a store, but empty
-    done = _cli("export", cwd=tmp_path)
-    assert done.returncode == 2
-    assert "'paper'" in done.stderr and "experiments.yaml" in done.stderr and "orchestrate rank" in done.stderr
+    for command in ("export", "report", "logs mix:1"):
+        done = _cli(*command.split(), cwd=tmp_path)
+        assert done.returncode == 2, command
+        assert "experiments.yaml" in done.stderr and "orchestrate rank" in done.stderr, (command, done.stderr)
 
 
 def test_global_options_after_the_command_mean_the_same(demo_folder, capsys):

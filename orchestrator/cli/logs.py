@@ -41,8 +41,9 @@ def find_node(store, experiment_id: int | None, pattern: str):
         mine = {n.key for n in store.nodes(experiment_id=experiment_id)}
         matches = [n for n in matches if n.key in mine] or matches
     if not matches:
-        raise StereoError(f"no node {pattern!r} in the store {store.url} (`orchestrate status` lists the keys "
-                          "and names)")
+        from orchestrator.secrets import mask_url
+        raise StereoError(f"no node {pattern!r} in the store {mask_url(store.url)} (`orchestrate status` lists "
+                          "the keys and names)")
     if len(matches) > 1:
         shown = ", ".join(f"{n.name} [{n.key}]" for n in matches[:8])
         raise StereoError(f"{pattern!r} names {len(matches)} nodes ({shown}); give more of the key")
@@ -76,6 +77,8 @@ def run(args) -> int:
     store = located.open_store()
     try:
         exp = store.experiment(located.experiment)
+        if exp is None and not store.find_nodes(args.node):
+            located.stored_experiment(store)          # says what was looked for and which command makes it
         node = find_node(store, exp.id if exp else None, args.node)
     finally:
         store.close()

@@ -24,14 +24,6 @@ Examples:
 """
 
 
-def store_from_args(args, *, create: bool):
-    """(store, experiment name or None, results folder) the global options and the working folder name (the
-    one rule of `orchestrator.cli._locate`); a report needs no configuration when only a store is at hand."""
-    from orchestrator.cli._locate import locate
-    located = locate(args)
-    return located.open_store(create=create), located.experiment, located.results
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "report", help="tables and figures of an experiment from the store (LaTeX, Markdown, JSON)",
@@ -57,13 +49,6 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _current(args, store, experiment: str):
-    """The configuration's current results (`orchestrator.results.current_results_here`)."""
-    from orchestrator.config import load_config_from_args
-    from orchestrator.results import current_results_here
-    return current_results_here(store, load_config_from_args(args), store.experiment(experiment).id, "report")
-
-
 def run(args) -> int:
     from orchestrator.report.load import load_report_data
     from orchestrator.report.render import FORMATS, ReportError, write_report
@@ -72,11 +57,21 @@ def run(args) -> int:
         raise ReportError(f"unknown report format {args.format!r}; choose one of {', '.join(FORMATS)}")
     if args.boot < 10:
         raise ReportError(f"--boot {args.boot}: at least 10 resamples are needed")
-    store, configured, results = store_from_args(args, create=False)
+    from orchestrator.cli._locate import locate
+    located = locate(args)
+    store, configured, results = located.open_store(), located.experiment, located.results
     try:
         benchmarks = [b.strip() for b in args.benchmarks.split(",") if b.strip()] if args.benchmarks else None
         experiment = args.experiment or (configured if configured and store.experiment(configured) else None)
-        current = _current(args, store, experiment) if experiment and experiment == configured else None
+        if store.experiment(experiment) is None:     # says what was looked for and which command makes it
+            located.experiment = experiment
+            if args.experiment:
+                located.searched = "asked for with --experiment"
+            located.stored_experiment(store)
+        current = None
+        if located.config is not None and experiment == configured:   # the rows of the current plan
+            from orchestrator.results import current_results_here
+            current = current_results_here(store, located.config, store.experiment(experiment).id, "report")
         data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=args.ci,
                                 predictions=not args.no_figures, current=current)
     finally:
