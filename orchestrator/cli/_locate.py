@@ -54,7 +54,7 @@ class Located:
         if experiment is not None:
             return experiment
         held = [e.name for e in store.experiments()]
-        what = f"experiment {self.experiment!r}" if self.experiment else "any experiment"
+        what = f"experiment {self.experiment!r}" if self.experiment else "experiment"
         holds = f"it holds {', '.join(map(repr, held))}" if held else "it holds none"
         raise StereoError(f"store {self.store_display} has no {what} ({self.searched}; {holds}); {MAKE_ONE}"
                           + ("" if not held else ", or choose one with --config FILE"))

@@ -80,6 +80,25 @@ def export_table(store, experiment, current=None) -> dict:
                      "mean": mean_of(metrics, benchmarks), "rank": rank, "node": key, "evaluations": evals})
     rows.sort(key=lambda r: (_ORDER[r["kind"]], r["rank"] if r["rank"] is not None else 10 ** 9, r["k"] or 0,
                              r["name"]))
+    aliases = _benchmark_aliases(experiment)
+    headline = _headline_metrics(experiment)
+    for row in store.imported():
+        metrics = {b: None for b in benchmarks}
+        for name, value in (row.metrics or {}).items():
+            b = aliases.get(name.lower())
+            if b is not None:
+                metrics[b] = value
+        evals = {b: {"dataset": None, "protocol": None, "metric": headline.get(b), "value": v,
+                     "metrics": {headline[b]: v} if headline.get(b) else {}, "n_images": None}
+                 for b, v in metrics.items() if v is not None}
+        rows.append({"name": row.name, "kind": "imported", "datasets": list(row.datasets), "k": None,
+                     "metrics": metrics, "mean": mean_of(metrics, benchmarks), "rank": None, "node": None,
+                     "evaluations": evals, "imported_kind": row.kind, "source": row.source})
+    for r in rows:
+        r.pop("state", None)
+    return {"experiment": experiment.name, "protocol": experiment.protocol, "benchmarks": benchmarks, "rows": rows}
+
+
 def experiment_evaluations(store, experiment) -> dict[str, dict]:
     """{model key: {benchmark: Evaluation}} of the experiment's done evaluation nodes."""
     mine = {link.node_key for link in store.links(experiment.id)}
