@@ -114,17 +114,31 @@ def test_timm_imports_without_torchvision_and_placeholders_say_so():
         "assert importlib.util.find_spec('torchvision') is None, 'this test needs a machine without torchvision'\n"
         "from stereo.models.timm_import import import_timm\n"
         "timm = import_timm()\n"
-        "import torchvision.transforms as T\n"
+        "from timm.layers import create_norm\n"
         "try:\n"
-        "    T.Resize(3)\n"
+        "    create_norm.FrozenBatchNorm2d(3)\n"
         "except ImportError as exc:\n"
         "    print('refused:', exc)\n"
+        "print('afterwards:', importlib.util.find_spec('torchvision'), 'torchvision' in sys.modules)\n"
         "print(type(timm.create_model('mobilenetv2_100', pretrained=False)).__name__)\n")
     if "needs a machine without torchvision" in result.stderr:
         pytest.skip("torchvision is installed here: timm imports it directly")
     assert result.returncode == 0, result.stderr
-    assert "refused: torchvision.transforms.Resize needs torchvision, which is not installed" in result.stdout
+    assert "refused: torchvision.ops.misc.FrozenBatchNorm2d needs torchvision, which is not installed" in result.stdout
+    # the placeholders served timm's import only: the rest of the process still sees no torchvision
+    assert "afterwards: None False" in result.stdout
     assert "EfficientNet" in result.stdout
+
+
+def test_timm_leaves_transformers_seeing_no_torchvision():
+    result = _python("from stereo.models import create_model\n"
+                     "create_model('lightstereo-s')\n"
+                     "from transformers.utils import is_torchvision_available\n"
+                     "print('torchvision available:', is_torchvision_available())\n")
+    if result.returncode != 0 and "No module named 'transformers'" in result.stderr:
+        pytest.skip("transformers (the hf extra) is not installed")
+    assert result.returncode == 0, result.stderr
+    assert "torchvision available: False" in result.stdout
 
 
 def test_missing_timm_is_a_model_error_saying_how_to_install_it():

@@ -182,7 +182,7 @@ def test_bad_slurm_block_is_a_configuration_error(tmp_path):
     cfg = experiment(tmp_path, slurm_block={"gpu": 2})
     done = run_cli("--config", str(cfg), "--results", str(tmp_path / "r"), "--executor", "slurm", "rank", cwd=tmp_path)
     assert done.returncode == 2, done.stderr
-    assert "executor.slurm: unknown key(s) gpu" in done.stderr and "Traceback" not in done.stderr
+    assert "key executor.slurm.gpu: unknown key 'gpu'" in done.stderr and "Traceback" not in done.stderr
 
 
 # ------------------------------------------------------------------------------------------------ real Slurm

@@ -3,12 +3,15 @@
 Every timm release imports torchvision at module level (`timm.layers`, `timm.data`), but our models only use
 timm's network definitions, which never call it; and no CPU torchvision exists for every torch we support, so
 timm is installed with `pip install --no-deps timm`. When (and only when) `torchvision` cannot be imported,
-`import_timm()` appends a finder to `sys.meta_path` that serves placeholder `torchvision.*` modules: their
-attributes are placeholders that raise ImportError naming torchvision when called. A real torchvision, when
-installed, is always found first (the finder is last on the path and is not added at all then).
+`import_timm()` appends a finder to `sys.meta_path` that serves placeholder `torchvision.*` modules while timm
+imports: their attributes are placeholders that raise ImportError naming torchvision when called. Afterwards the
+finder and the placeholder modules are withdrawn again, so the rest of the process (transformers, which probes
+for torchvision, or the user's own code) still sees that torchvision is absent. A real torchvision, when
+installed, is used as it is (no finder is added then).
 """
 from __future__ import annotations
 
+import contextlib
 import importlib.abc
 import importlib.machinery
 import importlib.util
@@ -70,27 +73,35 @@ class _TorchvisionPlaceholderFinder(importlib.abc.MetaPathFinder, importlib.abc.
 
 
 def _torchvision_importable() -> bool:
-    if any(isinstance(f, _TorchvisionPlaceholderFinder) for f in sys.meta_path):
-        return True  # already served by our placeholders
     try:
         return importlib.util.find_spec("torchvision") is not None
     except (ImportError, ValueError):
         return False
 
 
-def install_torchvision_placeholders() -> bool:
-    """Add the placeholder finder unless torchvision (real or placeholder) is importable; True if added."""
-    if _torchvision_importable():
-        return False
-    sys.meta_path.append(_TorchvisionPlaceholderFinder())
-    return True
+@contextlib.contextmanager
+def torchvision_placeholders():
+    """Placeholder `torchvision.*` modules for the duration of the block, unless torchvision is importable."""
+    if "torchvision" in sys.modules or _torchvision_importable():
+        yield False
+        return
+    finder = _TorchvisionPlaceholderFinder()
+    sys.meta_path.append(finder)
+    try:
+        yield True
+    finally:
+        sys.meta_path.remove(finder)
+        for name in [n for n, m in sys.modules.items() if isinstance(m, _PlaceholderModule)]:
+            del sys.modules[name]
 
 
 def import_timm():
     """The `timm` module; ModelError saying how to install it when it is missing."""
-    install_torchvision_placeholders()
+    if sys.modules.get("timm") is not None:
+        return sys.modules["timm"]
     try:
-        import timm
+        with torchvision_placeholders():
+            import timm
     except ImportError as exc:
         raise ModelError(f"this model needs the timm package: {INSTALL_HINT} (no torchvision needed); "
                          f"importing it failed: {exc}") from exc
