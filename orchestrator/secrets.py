@@ -28,6 +28,12 @@ def register_url(url: str | None) -> None:
         _SECRETS.update({password, quote(password, safe="")})
 
 
+def forget_passwords() -> None:
+    """Start a new command with an empty registry: one command's store password must not mangle the output of
+    the next command run in the same process (tests and notebooks call `orchestrator.cli.main` repeatedly)."""
+    _SECRETS.clear()
+
+
 def mask_url(url: str | None) -> str | None:
     """`url` with its password replaced by ***, for display and for the experiment row."""
     if url is None:

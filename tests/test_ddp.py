@@ -2,6 +2,7 @@
 same weights as one process taking all of it."""
 from __future__ import annotations
 
+import importlib.util
 import os
 import socket
 
@@ -43,4 +44,7 @@ def test_two_gloo_ranks_match_one_process(tmp_path):
     for k, v in b["model_state"].items():
         assert torch.allclose(a["model_state"][k], v, rtol=1e-4, atol=1e-6), k
     assert abs(a["loss"] - b["loss"]) < 1e-5 * max(1.0, abs(b["loss"]))
-    assert not (tmp_path / "ddp" / "tb").exists() and (tmp_path / "ddp" / "log.jsonl").is_file()
+    assert (tmp_path / "ddp" / "log.jsonl").is_file()
+    # TensorBoard scalars (on by default where it is installed) come from rank 0 alone: one event file
+    events = sorted((tmp_path / "ddp" / "tb").glob("**/events.out.tfevents.*"))
+    assert len(events) == (1 if importlib.util.find_spec("tensorboard") else 0), events

@@ -97,3 +97,12 @@ def test_a_postgresql_password_appears_nowhere(tmp_path, pg_url):  # noqa: F811
     assert PASSWORD not in dump and "Zq9" not in dump
     assert _files_holding(tmp_path / "results", PASSWORD) == []
     engine.dispose()
+
+
+def test_one_commands_password_does_not_mask_the_next_commands_output(tmp_path):
+    from orchestrator.cli import main
+    from orchestrator.secrets import redact, register_url
+    register_url("postgresql+psycopg://user:stereo@127.0.0.1:1/db")
+    assert redact("protocol stereo-anything") == "protocol ***-anything"      # within that command: masked
+    assert main(["--config", str(tmp_path / "missing.yaml"), "config", "check"]) == 2
+    assert redact("protocol stereo-anything") == "protocol stereo-anything"   # a new command starts afresh

@@ -192,7 +192,7 @@ def test_rank_through_slurm_reattaches_after_kill_and_equals_local(tmp_path, slu
     re-attaches (one job per node in sacct); the results equal the local executor's (same seeds)."""
     since = time.time()
     # a lease the pretrain job outlives: the second orchestrator takes the node over once it has run out
-    cfg = experiment(tmp_path, pre_iters=40, lease=6.0)
+    cfg = experiment(tmp_path, pre_iters=120, lease=6.0)
     local = run_cli("--config", str(cfg), "--results", str(tmp_path / "local"), "rank", "--quiet", "--json",
                     cwd=tmp_path)
     assert local.returncode == 0, local.stderr
@@ -208,7 +208,11 @@ def test_rank_through_slurm_reattaches_after_kill_and_equals_local(tmp_path, slu
     assert slurm.sacct_state(job_id) in ("RUNNING", "COMPLETING", "COMPLETED")   # the job outlived its orchestrator
     second = run_cli(*args, cwd=tmp_path)
     assert second.returncode == 0, second.stderr
-    assert "attach  pretrain:SF" in second.stderr
+    # the restarted orchestrator takes the node over once the killed one's lease has run out: it re-attaches to
+    # the running job, or (on a fast machine the job may finish within the lease) collects its result; it never
+    # submits the pretrain again
+    assert "attach  pretrain:SF" in second.stderr or "done    pretrain:SF" in second.stderr, second.stderr
+    assert "start   pretrain:SF" not in second.stderr, second.stderr
 
     store = store_of(tmp_path / "slurm")
     nodes = store.nodes()

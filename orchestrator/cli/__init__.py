@@ -175,8 +175,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from orchestrator.secrets import redact, register_url
+    from orchestrator.secrets import forget_passwords, redact, register_url
     from orchestrator.store import StoreUnavailable
+    forget_passwords()
     register_url(getattr(args, "store", None))   # its password is masked in every message from here on
     register_url(os.environ.get("STEREO_STORE_URL"))
     try:
