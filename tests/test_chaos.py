@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from processes import children, cmdline
 from orchestrator.store import DONE, Store
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,33 +38,14 @@ def _export(results: Path) -> dict:
     return json.loads(out.stdout)
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    found.append(int(entry.name))
-            except (OSError, IndexError, ValueError):
-                continue
-    return found
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
-
-
 def _target(kind: str, orchestrator: int) -> int | None:
     """The pid to kill: the orchestrator, its fork server, or one job the fork server runs."""
     if kind == "orchestrator":
         return orchestrator
-    servers = [p for p in _children(orchestrator) if "orchestrator.executors.forkserver" in _cmdline(p)]
+    servers = [p for p in children(orchestrator) if "orchestrator.executors.forkserver" in cmdline(p)]
     if kind == "forkserver":
         return servers[0] if servers else None
-    jobs = [j for s in servers for j in _children(s)]
+    jobs = [j for s in servers for j in children(s)]
     return jobs[0] if jobs else None
 
 

@@ -15,31 +15,13 @@ from pathlib import Path
 import pytest
 
 from orchestrator.executors.slurm import LOST_AFTER_S, vanished
+from processes import children, cwd
 from orchestrator.store import DONE, FAILED, INTERRUPTED, Store
 from orchestrator_data import tiny_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
 pytestmark = pytest.mark.timeout(400)
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(entry.name))
-            except (OSError, IndexError, ValueError):
-                continue
-    return out
-
-
-def _cwd(pid: int) -> str:
-    try:
-        return os.readlink(f"/proc/{pid}/cwd")
-    except OSError:
-        return ""
 
 
 def _wait(what, condition, proc, timeout=180.0):
@@ -55,8 +37,8 @@ def _wait(what, condition, proc, timeout=180.0):
 
 def _fork_server_and_job(orchestrator: int, run_dir: Path):
     """(fork server pid, pid of the job running in run_dir) below the orchestrator, or None."""
-    for server in _children(orchestrator):
-        jobs = [p for p in _children(server) if _cwd(p) == str(run_dir)]
+    for server in children(orchestrator):
+        jobs = [p for p in children(server) if cwd(p) == str(run_dir)]
         if jobs:
             return server, jobs[0]
     return None
