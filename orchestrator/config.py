@@ -774,6 +774,8 @@ def apply_override(data: dict, assignment: str) -> None:
     parts = [p for p in key.strip().split(".") if p]
     if not parts:
         raise ConfigError(f"--set {assignment!r}: empty key")
+    from orchestrator.secrets import register_text
+    register_text(text)   # a password in a value that does not parse still reaches the error message in pieces
     try:
         value = yaml.safe_load(text) if text.strip() else None
     except yaml.YAMLError as exc:

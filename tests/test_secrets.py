@@ -106,3 +106,55 @@ def test_one_commands_password_does_not_mask_the_next_commands_output(tmp_path):
     assert redact("protocol stereo-anything") == "protocol ***-anything"      # within that command: masked
     assert main(["--config", str(tmp_path / "missing.yaml"), "config", "check"]) == 2
     assert redact("protocol stereo-anything") == "protocol stereo-anything"   # a new command starts afresh
+
+
+LONG = "Kp4-vN8q-Tz2w-Hs6y-Lb1m-Rc9x-Fd3j-Wg7e-Ua5t-Qy0o-Ep2i-Mh8k"   # longer than PyYAML's context snippets
+
+
+@pytest.mark.parametrize("password", ["S3cretPW", LONG, "p@ss:wo%rd!"])
+def test_a_password_in_a_value_that_does_not_parse_is_masked_in_every_piece(tmp_path, capsys, password):
+    """PyYAML's error context cuts the value (`alice:S3cr ...`, `... lice:S3cretPW@127`): no piece of the
+    password of 4 characters or more may reach the message, whether written plainly or URL-encoded."""
+    from urllib.parse import quote
+
+    from orchestrator.cli import main
+    cfg = tiny_experiment(tmp_path, train=("alpha",), benchmarks=(("bench1", "eth3d"),))
+    for shown in {password, quote(password, safe="")}:
+        value = f"[postgresql+psycopg://alice:{shown}@127.0.0.1:5432/results"
+        assert main(["--config", str(cfg), "--set", f"store.url={value}", "config", "check"]) == 2
+        err = capsys.readouterr().err
+        assert "cannot parse value" in err and "alice:***@127.0.0.1" in err, err
+        for text in {password, shown}:
+            pieces = {text[i:i + 4] for i in range(len(text) - 3)}
+            assert not [p for p in pieces if p in err], err
+
+
+def test_pieces_of_a_registered_password_are_masked_where_they_stand_alone():
+    from orchestrator.secrets import forget_passwords
+    forget_passwords()
+    register_url(f"postgresql://bob:{LONG}@db:5432/x")
+    assert redact(f"got ... {LONG[20:]}@db and {LONG[:9]} ...") == "got ... ***@db and *** ..."
+    assert redact(f"middle {LONG[10:30]} cut") == "middle *** cut"
+    assert redact("Kp4-vN8q inside wordsKp4-vN8qx stay") == "*** inside wordsKp4-vN8qx stay"
+    assert redact("nothing of it here: stereo-anything") == "nothing of it here: stereo-anything"
+    assert redact("url sqlite:////tmp/x.db and mysql://u:other-pw@h/d") == "url sqlite:////tmp/x.db and mysql://u:***@h/d"
+    assert redact("later other-pw alone") == "later *** alone"   # a URL's password seen once is known from then on
+    forget_passwords()
+
+
+def test_a_traceback_and_a_driver_message_carry_no_password(tmp_path, capsys, monkeypatch):
+    """Whatever prints it (a bug's traceback, a message of the database driver), the password is masked."""
+    from orchestrator import cli
+    from orchestrator.cli import main
+    url = f"postgresql+psycopg://alice:{LONG}@127.0.0.1:9/results"
+
+    def boom(args):
+        print(f'driver: password authentication failed near "{LONG[:30]}"', file=sys.stderr)
+        raise RuntimeError(f"unexpected state for {url.replace('alice:', '')} ... {LONG[-25:]}")
+
+    real = cli.parse_args
+    monkeypatch.setattr(cli, "parse_args", lambda argv: setattr(ns := real(argv), "func", boom) or ns)
+    assert main(["--store", url, "status"]) == 1
+    out = capsys.readouterr()
+    assert "RuntimeError" in out.err and "Traceback" in out.err
+    assert not [LONG[i:i + 4] for i in range(len(LONG) - 3) if LONG[i:i + 4] in out.out + out.err], out.err

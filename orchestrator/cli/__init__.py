@@ -175,18 +175,27 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    from orchestrator.secrets import forget_passwords, redact, register_url
-    from orchestrator.store import StoreUnavailable
+    from orchestrator.secrets import RedactingStream, forget_passwords, register_url
     forget_passwords()
     register_url(getattr(args, "store", None))   # its password is masked in every message from here on
     register_url(os.environ.get("STEREO_STORE_URL"))
+    streams = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = RedactingStream(sys.stdout), RedactingStream(sys.stderr)  # no print can miss it
+    try:
+        return _run(args)
+    finally:
+        sys.stdout, sys.stderr = streams
+
+
+def _run(args) -> int:
+    from orchestrator.store import StoreUnavailable
     try:
         code = args.func(args)
     except StoreUnavailable as exc:  # not the user's input: the work done so far is stored; run again later
-        print(f"orchestrate: error: {redact(str(exc))}", file=sys.stderr)
+        print(f"orchestrate: error: {exc}", file=sys.stderr)
         return 1
     except StereoError as exc:
-        print(f"orchestrate: error: {redact(str(exc))}", file=sys.stderr)
+        print(f"orchestrate: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("orchestrate: interrupted", file=sys.stderr)
@@ -194,8 +203,11 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:            # `orchestrate status | head`: the reader left, nothing more to say
         sys.stderr.close()
         return 0
+    except Exception:                  # a bug: its traceback, printed through the redacting stderr
+        import traceback
+        traceback.print_exc()
+        return 1
     return int(code or 0)
-
 
 if __name__ == "__main__":
     sys.exit(main())
