@@ -23,10 +23,10 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from orchestrator.budget import fidelity  # noqa: E402
+from orchestrator.results.budget import fidelity  # noqa: E402
 from orchestrator.cli import main  # noqa: E402
 from orchestrator.cli.demo import demo_config  # noqa: E402
-from orchestrator.demo_corpus import build_demo_corpus  # noqa: E402
+from orchestrator.demo.corpus import build_demo_corpus  # noqa: E402
 from orchestrator.store import DONE, Store  # noqa: E402
 
 

@@ -29,8 +29,8 @@ sys.path.insert(0, str(REPO))
 import yaml  # noqa: E402
 
 from orchestrator.config import load_config  # noqa: E402
-from orchestrator.demo_corpus import build_demo_corpus  # noqa: E402
-from orchestrator.plan import Planner  # noqa: E402
+from orchestrator.demo.corpus import build_demo_corpus  # noqa: E402
+from orchestrator.planning.plan import Planner  # noqa: E402
 
 
 class StatCounter:

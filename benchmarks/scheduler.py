@@ -27,10 +27,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import orchestrator.scheduler as scheduler_module  # noqa: E402
-from orchestrator.executors.base import Executor, Job, JobState, Task  # noqa: E402
-from orchestrator.plan import Plan, PlanNode, critical_path  # noqa: E402
-from orchestrator.scheduler import Scheduler  # noqa: E402
+import orchestrator.running.scheduler as scheduler_module  # noqa: E402
+from orchestrator.running.executors.base import Executor, Job, JobState, Task  # noqa: E402
+from orchestrator.planning.plan import Plan, PlanNode, critical_path  # noqa: E402
+from orchestrator.running.scheduler import Scheduler  # noqa: E402
 from orchestrator.store import Store  # noqa: E402
 
 BENCHMARKS = ("kitti12", "kitti15", "middlebury", "eth3d")

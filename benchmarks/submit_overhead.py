@@ -23,7 +23,7 @@ sys.path.insert(0, str(REPO / "tests"))
 def trivial_tasks(base: Path, n: int, tag: str):
     import torch
 
-    from orchestrator.executors.base import Task
+    from orchestrator.running.executors.base import Task
     ckpt = base / "given.pt"
     if not ckpt.exists():
         torch.save({"model_state": {}}, ckpt)
@@ -80,8 +80,8 @@ def main() -> int:
     parser.add_argument("--skip-rank", action="store_true", help="only the per-node overhead")
     args = parser.parse_args()
 
-    from orchestrator.executors.local import LocalExecutor
-    from orchestrator.executors.slurm import SlurmExecutor
+    from orchestrator.running.executors.local import LocalExecutor
+    from orchestrator.running.executors.slurm import SlurmExecutor
     with tempfile.TemporaryDirectory(prefix="submit-overhead-") as tmp:
         base = Path(tmp)
         local = LocalExecutor(cpu_slots=args.nodes, threads=1)

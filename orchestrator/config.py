@@ -222,7 +222,7 @@ class ExperimentConfig:
     description: str = ""
     path: Path | None = None
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False)
-    # dataset fingerprints taken while this configuration is in use, by dataset identity (orchestrator.plan)
+    # dataset fingerprints taken while this configuration is in use, by dataset identity (orchestrator.planning.plan)
     fingerprints: dict = field(default_factory=dict, repr=False, compare=False)
     models: tuple[ModelConfig, ...] = ()
     lines: Mapping = field(default_factory=dict, repr=False, compare=False)  # key path tuple -> YAML line
@@ -620,7 +620,7 @@ def _executor(r: _Reader, value, path) -> ExecutorConfig:
 def _slurm_options(r: _Reader, value, path) -> dict:
     """The `executor.slurm` block, checked whatever the executor kind (a typo must not wait for `--executor
     slurm` on the cluster to show)."""
-    from orchestrator.executors.slurm import SLURM_OPTIONS, check_options
+    from orchestrator.running.executors.slurm import SLURM_OPTIONS, check_options
     options = r.mapping(value, path, SLURM_OPTIONS)
     try:
         check_options(options)

@@ -1,4 +1,4 @@
-"""A stand-in for a foreign code base's trainer and predictor, driven by `orchestrator.external` in the tests.
+"""A stand-in for a foreign code base's trainer and predictor, driven by `orchestrator.running.external` in the tests.
 
 It deliberately imports nothing from this project: it reads the train list and its JSON sidecar as any other
 code base would (the documented format), decodes the ground truth with its own readers, and "trains" the

@@ -12,8 +12,8 @@ import yaml
 from native_writers import write_eth3d
 from orchestrator.cli import main
 from orchestrator.config import load_config
-from orchestrator.jobs import run_node
-from orchestrator.plan import Planner
+from orchestrator.running.jobs import run_node
+from orchestrator.planning.plan import Planner
 from orchestrator_data import tiny_experiment
 from stereo.datasets.base import StereoDataset
 

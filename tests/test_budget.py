@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from orchestrator.budget import (Standing, budget_figures, budget_ranking, fidelity, halving_step, kendall_tau,
+from orchestrator.results.budget import (Standing, budget_figures, budget_ranking, fidelity, halving_step, kendall_tau,
                                  keep_count, read_standing, rungs)
 from orchestrator.cli import main
 from orchestrator.config import load_config
-from orchestrator.plan import Planner
-from orchestrator.segments import segment_iterations, segment_key, segments_of
+from orchestrator.planning.plan import Planner
+from orchestrator.planning.segments import segment_iterations, segment_key, segments_of
 from orchestrator.store import DONE, Store
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -42,7 +42,7 @@ def _target(kind: str, orchestrator: int) -> int | None:
     """The pid to kill: the orchestrator, its fork server, or one job the fork server runs."""
     if kind == "orchestrator":
         return orchestrator
-    servers = [p for p in children(orchestrator) if "orchestrator.executors.forkserver" in cmdline(p)]
+    servers = [p for p in children(orchestrator) if "orchestrator.running.executors.forkserver" in cmdline(p)]
     if kind == "forkserver":
         return servers[0] if servers else None
     jobs = [j for s in servers for j in children(s)]

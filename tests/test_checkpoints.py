@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from orchestrator.cli import main
-from orchestrator.jobs import run_node
+from orchestrator.running.jobs import run_node
 from stereo.errors import ModelError
 from stereo.models import create_model, load_into, load_model, save_checkpoint
 from stereo.models.checkpoint import detect_layout, read_file

@@ -176,7 +176,7 @@ def test_global_options_after_the_command_mean_the_same(demo_folder, capsys):
 
 def test_config_show_lists_the_keys_rank_plans_and_check_validates(demo_folder, capsys):
     from orchestrator.config import load_config
-    from orchestrator.plan import Planner
+    from orchestrator.planning.plan import Planner
     cfg = demo_folder / "experiments.yaml"
     plan, base, singles = Planner(load_config(cfg)).rank_plan()
     code, out, _ = _run(capsys, "--config", str(cfg), "config", "show", "--json")

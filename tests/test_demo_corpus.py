@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from orchestrator.demo_corpus import (BENCHMARKS, PRETRAIN, STAMP, TRAIN, _render_set, _seed, _spec,
+from orchestrator.demo.corpus import (BENCHMARKS, PRETRAIN, STAMP, TRAIN, _render_set, _seed, _spec,
                                       build_demo_corpus, written_format)
 from stereo.datasets import build_dataset
 from stereo.datasets.synthetic import render_scene

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from orchestrator.scheduler import StateView, new_owner
+from orchestrator.running.scheduler import StateView, new_owner
 from orchestrator.store import DONE, RUNNING, NodeChange, Store, StoreUnavailable
 from test_postgres_store import pg_url  # noqa: F401  (fixture: a fresh PostgreSQL schema per test)
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestrator.demo_corpus import WRITERS
-from orchestrator.external import (expand_command, run_external_predictions, run_external_training,
+from orchestrator.demo.corpus import WRITERS
+from orchestrator.running.external import (expand_command, run_external_predictions, run_external_training,
                                    write_train_list)
 from stereo.datasets import build_dataset
 from stereo.datasets.families.decoders import DECODERS

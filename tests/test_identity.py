@@ -14,7 +14,7 @@ import yaml
 
 from orchestrator.cli import main
 from orchestrator.config import load_config
-from orchestrator.plan import KINDS, Planner
+from orchestrator.planning.plan import KINDS, Planner
 from stereo.datasets.base import StereoDataset
 from test_pseudo_orchestrated import experiment_with_pseudo_source
 
@@ -22,7 +22,7 @@ TRAININGS = {"pretrain", "finetune", "mix"}
 BELOW_PRETRAIN = {"pretrain", "finetune", "mix", "evaluate"}
 RUNTIME = ("workers=3", "log_every=7", "tensorboard=true", "device=cpu", "compile=true", "keep_at=[1]", "stop_at=1",
            "mlflow={uri: 'sqlite:///mlflow.db'}")
-# plans are made with evaluations at half the schedule, so that segments (orchestrator.segments) are planned: a
+# plans are made with evaluations at half the schedule, so that segments (orchestrator.planning.segments) are planned: a
 # segment is keyed by its model node and iteration, so its keys change exactly with its fine-tune's or mix's
 AT = "evaluation.at=[0.5, 1.0]"
 

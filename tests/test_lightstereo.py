@@ -182,7 +182,7 @@ def test_reference_crop_through_orchestrate_evaluate(shared_data, tmp_path, open
 @pytest.mark.shared_data
 def test_pretrain_checkpoint_feeds_evaluation_jobs_with_the_configured_model(shared_data, tmp_path,
                                                                              openstereo_checkpoint):
-    from orchestrator.jobs import run_node
+    from orchestrator.running.jobs import run_node
     from stereo.io import read_pfm
     root = write_reference_crop(shared_data, tmp_path / "data")
     spec = {"kind": "evaluate", "model": {"name": "lightstereo-s", "args": {}}, "model_node": "pretrain:SF",

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.executors.slurm import LOST_AFTER_S, vanished
+from orchestrator.running.executors.slurm import LOST_AFTER_S, vanished
 from processes import children, cwd
 from orchestrator.store import DONE, FAILED, INTERRUPTED, Store
 from orchestrator_data import tiny_experiment

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from orchestrator.config import ConfigError, load_config
-from orchestrator.plan import Planner, content_key, critical_path
+from orchestrator.planning.plan import Planner, content_key, critical_path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from orchestrator_data import tiny_experiment, write_list_dataset  # noqa: E402

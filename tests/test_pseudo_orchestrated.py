@@ -12,7 +12,7 @@ import yaml
 
 from orchestrator.cli import main
 from orchestrator.config import load_config
-from orchestrator.plan import Planner
+from orchestrator.planning.plan import Planner
 from orchestrator_data import tiny_experiment
 
 

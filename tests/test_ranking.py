@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from orchestrator.ranking import Candidate, mean_of, rank
+from orchestrator.results.ranking import Candidate, mean_of, rank
 
 B = ["kitti12", "kitti15", "middlebury", "eth3d"]
 

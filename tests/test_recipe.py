@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from orchestrator.config import ConfigError, load_config
-from orchestrator.plan import Planner, model_planners
+from orchestrator.planning.plan import Planner, model_planners
 from stereo.datasets import build_dataset
 from stereo.errors import DatasetError
 from stereo.train import TrainConfig
@@ -57,7 +57,7 @@ def test_paper_configuration_trains_final_pass_and_flyingthings_train_only():
 
 
 def test_paper_configuration_ranks_with_nmrf_and_its_ablation_example_is_valid(tmp_path):
-    from orchestrator.plan import check_runnable
+    from orchestrator.planning.plan import check_runnable
 
     text = (REPO / "experiments.yaml").read_text()
     config = load_config(REPO / "experiments.yaml")

@@ -18,7 +18,7 @@ import pytest
 
 from orchestrator_data import tiny_experiment
 
-from orchestrator.executors import slurm
+from orchestrator.running.executors import slurm
 from stereo.errors import StereoError
 
 SMALL_MODEL = {"max_disp": 16, "stem": 8, "feat": 16, "width": 8}
@@ -81,7 +81,7 @@ def store_of(results: Path):
 
 def pretrain_key(cfg: Path) -> str:
     from orchestrator.config import load_config
-    from orchestrator.plan import Planner
+    from orchestrator.planning.plan import Planner
     return Planner(load_config(cfg)).pretrain().key
 
 
@@ -97,8 +97,8 @@ def run_pretrain_only(cfg: Path, results: Path, on_start=None):
     """Run just the pretrain node of `cfg` through the Slurm executor, in this process (the scheduler and
     store as `orchestrate` uses them); returns (report, store)."""
     from orchestrator.config import load_config
-    from orchestrator.plan import Plan, Planner
-    from orchestrator.scheduler import execute, open_store, register_experiment
+    from orchestrator.planning.plan import Plan, Planner
+    from orchestrator.running.scheduler import execute, open_store, register_experiment
     config = load_config(cfg, results_dir=results, executor="slurm")
     plan = Plan()
     plan.add(Planner(config).pretrain())
@@ -356,7 +356,7 @@ def test_a_job_still_queued_for_its_run_folder_is_adopted_not_submitted_again(tm
     """An orchestrator killed between sbatch and recording the job id: the next submit finds the job through
     the run folder and adopts it."""
     from orchestrator.config import load_config
-    from orchestrator.plan import Planner
+    from orchestrator.planning.plan import Planner
     since = time.time()
     cfg = experiment(tmp_path, pre_iters=5000)
     node = Planner(load_config(cfg)).pretrain()

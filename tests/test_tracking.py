@@ -62,7 +62,7 @@ def test_training_logs_an_mlflow_run(tmp_path):
 
 def test_tracking_never_changes_a_key(tmp_path):
     from orchestrator.config import load_config
-    from orchestrator.plan import Planner
+    from orchestrator.planning.plan import Planner
     cfg = tiny_experiment(tmp_path)
     plain = {n.name: n.key for n in Planner(load_config(cfg)).rank_plan()[0]}
     tracked = load_config(cfg, [f"tracking={{mlflow: {{uri: 'sqlite:///{tmp_path}/m.db'}}, tensorboard: false}}"])

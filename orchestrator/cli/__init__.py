@@ -97,7 +97,7 @@ class VersionAction(argparse.Action):
 
 def version_text() -> str:
     from importlib.metadata import PackageNotFoundError, version
-    from orchestrator.plan import code_version
+    from orchestrator.planning.plan import code_version
     try:
         number = version("stereo-anything-orchestrator")
     except PackageNotFoundError:

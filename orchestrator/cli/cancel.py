@@ -42,7 +42,7 @@ def running_nodes(store, patterns: list[str]):
 
 def cancel_nodes(store, nodes, runs_dir: Path) -> tuple[list[dict], list[dict]]:
     """Mark, scancel and release `nodes`; returns (cancelled, skipped) as rows for the output."""
-    from orchestrator.executors.slurm import CANCEL_FILE, newest_job_id
+    from orchestrator.running.executors.slurm import CANCEL_FILE, newest_job_id
     from orchestrator.store import INTERRUPTED
     cancelled, skipped, ids = [], [], []
     for n in nodes:
@@ -69,7 +69,7 @@ def run(args) -> int:
     import shutil
 
     from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import open_store
+    from orchestrator.running.scheduler import open_store
     from stereo.errors import StereoError
     config = load_config_from_args(args)
     store = open_store(config, create=False)

@@ -45,7 +45,7 @@ def _configured(args):
 
 def planned_nodes(located) -> list[dict]:
     """Name, kind and key of every node `rank` plans, and the mixes' when the store holds a ranking."""
-    from orchestrator.plan import Planner
+    from orchestrator.planning.plan import Planner
     config = located.config
     planner = Planner(config)
     plan, _, _ = planner.rank_plan()
@@ -108,7 +108,7 @@ def run_show(args) -> int:
 
 
 def run_check(args) -> int:
-    from orchestrator.plan import check_runnable
+    from orchestrator.planning.plan import check_runnable
     located = _configured(args)
     config = located.config
     config.check_roots()

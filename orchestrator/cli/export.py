@@ -55,10 +55,10 @@ def register(subparsers) -> None:
 
 def export_table(store, experiment, current=None) -> dict:
     """The export object (see the module docstring) for one stored experiment; with `current`
-    (`orchestrator.results.current_results`) the measured rows are the current configuration's plan, with the
+    (`orchestrator.results.current.current_results`) the measured rows are the current configuration's plan, with the
     headline by the configured metric, and custom runs are added from the experiment's links."""
-    from orchestrator.plan import MODEL_ROLES
-    from orchestrator.ranking import mean_of
+    from orchestrator.planning.plan import MODEL_ROLES
+    from orchestrator.results.ranking import mean_of
     benchmarks = list(experiment.benchmarks)
     evaluations = experiment_evaluations(store, experiment)
     rows = []
@@ -211,7 +211,7 @@ def run(args) -> int:
         experiment = located.stored_experiment(store)
         current = None
         if located.config is not None:     # the rows of the current configuration's plan
-            from orchestrator.results import current_results_here
+            from orchestrator.results.current import current_results_here
             current = current_results_here(store, located.config, experiment.id, "export")
         table = export_table(store, experiment, current)
         images = per_image_frame(store, table) if args.per_image else None

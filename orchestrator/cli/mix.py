@@ -34,7 +34,7 @@ def register(subparsers) -> None:
 
 def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """(exit code of any rank run, ranking {"ranking_id", "entries", "failures"}) the mixes are built from."""
-    from orchestrator.ranking import imported_candidates, rank
+    from orchestrator.results.ranking import imported_candidates, rank
     benchmarks = [b.benchmark for b in config.benchmarks]
     if args.use_imported_ranking:
         entries, failures = rank(imported_candidates(store, config), benchmarks)
@@ -43,7 +43,7 @@ def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tu
                               "on every benchmark for the configured training datasets (see `orchestrate import`)")
         ranking_id = store.add_ranking(experiment_id, entries, failures, source="imported")
         return 0, {"ranking_id": ranking_id, "entries": entries, "failures": failures}
-    from orchestrator.results import current_results
+    from orchestrator.results.current import current_results
     current = current_results(store, config, experiment_id, planned=planned)
     stored, reason = current.ranking, current.ranking_problem
     if stored is not None and not stored.entries:
@@ -62,9 +62,9 @@ def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tu
 
 def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """MIX_1..MIX_K of every configured model, all from the one stored ranking (the ranking model's)."""
-    from orchestrator.plan import Plan, model_planners
-    from orchestrator.ranking import mean_of
-    from orchestrator.scheduler import execute, summarize
+    from orchestrator.planning.plan import Plan, model_planners
+    from orchestrator.results.ranking import mean_of
+    from orchestrator.running.scheduler import execute, summarize
     if args.up_to > len(config.train):
         raise StereoError(f"--up-to {args.up_to} is larger than the number of training datasets "
                           f"({len(config.train)})")
@@ -103,13 +103,13 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import open_store, register_experiment
+    from orchestrator.running.scheduler import open_store, register_experiment
     config = load_config_from_args(args)
     if args.up_to > len(config.train) or args.up_to < 1:
         raise StereoError(f"--up-to must be between 1 and the number of training datasets ({len(config.train)}), "
                           f"got {args.up_to}")
     if args.use_imported_ranking:
-        from orchestrator.plan import preflight
+        from orchestrator.planning.plan import preflight
         preflight(config)
     planned = None if args.use_imported_ranking else plan_rank(config)  # checks the data before anything starts
     store = open_store(config)

@@ -44,7 +44,7 @@ def register(subparsers) -> None:
 
 def model_metrics(store, model_key: str, config) -> dict[str, float | None]:
     """{benchmark: headline value by the configured metric} of a model node's stored evaluations."""
-    from orchestrator.results import headline
+    from orchestrator.results.current import headline
     metric = {b.benchmark: b.metric for b in config.benchmarks}
     return {e.benchmark: headline(e, metric.get(e.benchmark, e.metric))
             for e in store.evaluations(model_keys=[model_key])}
@@ -56,7 +56,7 @@ def plan_rank(config, fractions=(), paused=None):
     every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
     `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
     rungs); `paused`: {fine-tune key: fractions of its stored segments} (`budget.stored_fractions`)."""
-    from orchestrator.plan import model_planners, preflight
+    from orchestrator.planning.plan import model_planners, preflight
     preflight(config)
     planner, *others = model_planners(config)
     planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
@@ -79,8 +79,8 @@ def baselines(config, store, planner) -> list[dict]:
 def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """Run the rank plan and store its ranking; returns (exit code, {"ranking_id", "entries", "failures",
     "baseline", "budget"}; halving adds "rungs" and "fidelity")."""
-    from orchestrator import budget
-    from orchestrator.results import ranked_nodes, ranking_basis
+    from orchestrator.results import budget
+    from orchestrator.results.current import ranked_nodes, ranking_basis
     if getattr(args, "budget", "full") == "halving":
         planned = plan_rank(config, budget.rungs(config, args.eta))
         code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
@@ -108,9 +108,9 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
 
 def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, dict]:
     """Every fine-tune to the end of its schedule (a run paused by halving continues from its last segment)."""
-    from orchestrator.budget import budget_figures, stored_fractions
-    from orchestrator.ranking import measured_candidates, rank
-    from orchestrator.scheduler import execute, summarize
+    from orchestrator.results.budget import budget_figures, stored_fractions
+    from orchestrator.results.ranking import measured_candidates, rank
+    from orchestrator.running.scheduler import execute, summarize
     planner, plan, base, singles = planned or plan_rank(config)
     paused = {key: [f for f in fs if f not in planner.fractions]
               for key, fs in stored_fractions(store, experiment_id, singles).items()}
@@ -168,7 +168,7 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
-    from orchestrator.scheduler import open_store, register_experiment
+    from orchestrator.running.scheduler import open_store, register_experiment
     config = load_config_from_args(args)
     if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):
         from orchestrator.config import ConfigError

@@ -70,7 +70,7 @@ def run(args) -> int:
             located.stored_experiment(store)
         current = None
         if located.config is not None and experiment == configured:   # the rows of the current plan
-            from orchestrator.results import current_results_here
+            from orchestrator.results.current import current_results_here
             current = current_results_here(store, located.config, store.experiment(experiment).id, "report")
         data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=args.ci,
                                 predictions=not args.no_figures, current=current)

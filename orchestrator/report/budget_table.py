@@ -25,7 +25,7 @@ def load_budget(store, exp) -> dict | None:
 
 def budget_summary(data) -> dict | None:
     """The figures of `rank --budget halving --json` ("budget" and "fidelity") from the report's data."""
-    from orchestrator.budget import budget_figures, fidelity
+    from orchestrator.results.budget import budget_figures, fidelity
 
     b = data.budget
     if not b or not b["iters"]:

@@ -1,7 +1,7 @@
 """Learning curves: each single run's and mix's zero-shot error against its training iterations.
 
 The points are the evaluations of a training's segments (`evaluation.at`, or the rungs of `rank --budget
-halving`; see orchestrator.segments) and of the finished model. A dataset stopped early by halving has a curve
+halving`; see orchestrator.planning.segments) and of the finished model. A dataset stopped early by halving has a curve
 that ends where it stopped. Curves are listed in the final ranking's order: the runs that went furthest first,
 then by their last mean (the order `rank --budget halving` ranks by; with every run complete, the ranking's
 order), mixes after the single runs by k. The table behind the figure is in every report format.
@@ -47,7 +47,7 @@ def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None
     `models`, e.g. the fine-tunes a halving ranking stopped) and the rows' own evaluations. Empty when no
     training was evaluated before its end. Values are read by `metrics` (benchmark -> the configured headline
     metric; default: the one recorded)."""
-    from orchestrator.results import headline
+    from orchestrator.results.current import headline
     wanted = {r.node for r in rows if r.node} | set(models or ())
     links = [link for link in store.links(exp.id) if link.role == "segment"]
     specs = {n.key: n.spec for n in store.nodes([link.node_key for link in links])}

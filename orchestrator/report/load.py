@@ -74,7 +74,7 @@ def _rows(store, exp, benchmarks: list[str], roles=ROW_ROLES) -> tuple[list[Resu
 
 
 def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[ResultRow], dict]:
-    """The rows of the current configuration's plan (`orchestrator.results.current_results`), with the stored
+    """The rows of the current configuration's plan (`orchestrator.results.current.current_results`), with the stored
     ranking's ranks, plus the experiment's custom runs; and {evaluation id: (row, evaluation)}."""
     rows, evaluations = [], {}
     planned = current.model_nodes()
@@ -194,7 +194,7 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     """The report of `experiment` (default: the most recently updated one) from `store` (an open `Store`).
 
     `benchmarks` restricts and orders the columns (default: the experiment's). With `current` (the
-    configuration's `orchestrator.results.current_results`, for the same experiment) the measured rows are the
+    configuration's `orchestrator.results.current.current_results`, for the same experiment) the measured rows are the
     current plan's, valued by the configured metrics, ranked by the stored ranking; without it, every node the
     experiment links. Raises `ReportError` when the store holds no such experiment."""
     exp = store.experiment(experiment)

@@ -67,7 +67,7 @@ def benchmark_lookup(config) -> dict[str, str]:
 def measured_candidates(store, config, planner, singles: Mapping[str, object]) -> list[Candidate]:
     """Each training dataset's single run as stored: its evaluations' headline values (read from their stored
     metrics by the metric each benchmark names now), or why it has none."""
-    from orchestrator.results import headline
+    from orchestrator.results.current import headline
     from orchestrator.store import DONE, FAILED
     out = []
     for ds in config.train:

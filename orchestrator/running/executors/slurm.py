@@ -1,6 +1,6 @@
 """The Slurm executor: one Slurm job per node, submitted through submitit (the `slurm` extra).
 
-A job runs the same `orchestrator.jobs` entry point as a local subprocess, in the node's run folder, and writes
+A job runs the same `orchestrator.running.jobs` entry point as a local subprocess, in the node's run folder, and writes
 only there; the orchestrator process records the result in the store (compute nodes never touch the
 database). A training with `gpus > 1` runs as one Slurm task per GPU with the torch.distributed variables set
 from Slurm's (DDP across the job's tasks). A job that Slurm preempts, times out or that someone cancels from
@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from orchestrator.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result, write_json_atomic
+from orchestrator.running.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result, write_json_atomic
 from stereo.errors import StereoError
 
 #: Keys of the `executor.slurm` block, with what they mean (for validation and --help).
@@ -188,7 +188,7 @@ class NodeRunner:
         if self.distributed and env.num_tasks > 1:
             submitit.helpers.TorchDistributedEnvironment().export(set_cuda_visible_devices=False, overwrite=True)
         self._record_environment(env)
-        from orchestrator import jobs
+        from orchestrator.running import jobs
 
         return jobs.main([self.run_dir])
 

@@ -20,9 +20,9 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from orchestrator.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result
+from orchestrator.running.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 PARENT_ENV = "ORCHESTRATOR_PARENT_PID"
 UNKNOWN_EXIT = -1000   # a process that is not our child ended: gone, exit status unknown
 NO_JOB_ENV = ("STEREO_STORE_URL",)   # jobs never touch the store: its URL (and password) stays out of them
@@ -51,11 +51,11 @@ def _parent_death_signal() -> None:
 
 
 class ForkServer:
-    """Client of `orchestrator.executors.forkserver`: starts jobs by forking a warm process (milliseconds
+    """Client of `orchestrator.running.executors.forkserver`: starts jobs by forking a warm process (milliseconds
     instead of the seconds a fresh Python with torch takes)."""
 
     def __init__(self, python: str, env: dict, timeout: float = 300.0):
-        self.proc = subprocess.Popen([python, "-m", "orchestrator.executors.forkserver"], stdin=subprocess.PIPE,
+        self.proc = subprocess.Popen([python, "-m", "orchestrator.running.executors.forkserver"], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env,
                                      preexec_fn=_parent_death_signal)
         self.exits: dict[int, int] = {}
@@ -326,10 +326,10 @@ class LocalExecutor(Executor):
                 except (OSError, RuntimeError, ValueError):  # the server died while starting: a plain process
                     self._fork, pid = None, None
             if pid is None:
-                cmd = [self.python, "-m", "orchestrator.jobs", str(task.run_dir)]
+                cmd = [self.python, "-m", "orchestrator.running.jobs", str(task.run_dir)]
                 if ddp:
                     cmd = [self.python, "-m", "torch.distributed.run", "--standalone",
-                           f"--nproc_per_node={len(gpus)}", "-m", "orchestrator.jobs", str(task.run_dir)]
+                           f"--nproc_per_node={len(gpus)}", "-m", "orchestrator.running.jobs", str(task.run_dir)]
                 with open(task.run_dir / JOB_LOG, "ab") as log:
                     process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                                env=env, cwd=str(task.run_dir), start_new_session=True,

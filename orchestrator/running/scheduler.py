@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from orchestrator.executors.base import Executor, Job, JobState, Task, read_result
-from orchestrator.plan import Plan, PlanNode, code_version, critical_path
+from orchestrator.running.executors.base import Executor, Job, JobState, Task, read_result
+from orchestrator.planning.plan import Plan, PlanNode, code_version, critical_path
 from orchestrator.secrets import mask_url
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store, StoreUnavailable
 from stereo.errors import StereoError
@@ -572,8 +572,8 @@ def register_experiment(store: Store, config) -> int:
 def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_failed: bool = False,
             rerun: Iterable[str] = (), display: bool = True, executor: Executor | None = None) -> RunReport:
     """Store the plan's nodes, apply `--rerun`, and run what is not done yet."""
-    from orchestrator.executors import create_executor
-    from orchestrator.plan import check_runnable
+    from orchestrator.running.executors import create_executor
+    from orchestrator.planning.plan import check_runnable
     states = store.states(list(plan.nodes))
     if rerun or any(states.get(k) != DONE for k in plan.nodes):
         check_runnable(config)  # the model, training options and protocol, before anything is stored or started

@@ -171,7 +171,7 @@ class Planner:
         self.model = model or config.model
         self._identity: dict[str, dict] = {}
         self._synth: dict[str, PlanNode] = {}
-        # fractions of a schedule at which fine-tunes and mixes are also evaluated (orchestrator.segments)
+        # fractions of a schedule at which fine-tunes and mixes are also evaluated (orchestrator.planning.segments)
         self.fractions: tuple[float, ...] = tuple(config.evaluation.at)
         self.extra_fractions: dict[str, tuple[float, ...]] = {}   # per model node key: its paused segments
 
@@ -311,7 +311,7 @@ class Planner:
 
     def evaluations(self, model: PlanNode, at: PlanNode | None = None) -> list[PlanNode]:
         """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists.
-        `at`: a segment of `model` (orchestrator.segments), evaluated on its checkpoint at that iteration."""
+        `at`: a segment of `model` (orchestrator.planning.segments), evaluated on its checkpoint at that iteration."""
         cfg = self.config
         out = []
         short = model.name.split(":", 1)[-1] if model.role != "mix" else self._tag(f"MIX{model.k}")
@@ -344,7 +344,7 @@ class Planner:
         model = plan.add(model)
         for ev in self.evaluations(model):
             plan.add(ev)
-        from orchestrator.segments import add_segments
+        from orchestrator.planning.segments import add_segments
         add_segments(self, plan, model, sorted(set(self.fractions) | set(self.extra_fractions.get(model.key, ()))))
         return model
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from orchestrator.config import ConfigError, ExperimentConfig
-from orchestrator.plan import Plan, Planner, PlanNode
-from orchestrator.ranking import Candidate, mean_of
+from orchestrator.planning.plan import Plan, Planner, PlanNode
+from orchestrator.results.ranking import Candidate, mean_of
 
 
 def scored_protocol(planner: Planner, benchmark) -> str:
@@ -108,7 +108,7 @@ class CurrentResults:
 
     def candidates(self) -> list[Candidate]:
         """Each training dataset's single run: its headline values, or why it has none."""
-        from orchestrator.ranking import measured_candidates
+        from orchestrator.results.ranking import measured_candidates
         return measured_candidates(self.store, self.config, self.planner, self.singles)
 
     def model_rows(self) -> list[dict]:

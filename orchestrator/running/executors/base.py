@@ -2,7 +2,7 @@
 `.result()`, `.cancel()`, `.job_id`; `Executor.attach(job_id, task)` re-attaches to a job an earlier
 orchestrator submitted (its id is stored on the node).
 
-A job runs `python -m orchestrator.jobs RUN_DIR`: it reads `RUN_DIR/task.json`, writes only into RUN_DIR and
+A job runs `python -m orchestrator.running.jobs RUN_DIR`: it reads `RUN_DIR/task.json`, writes only into RUN_DIR and
 ends by writing `RUN_DIR/result.json` atomically. The orchestrator reads that file and records it in the store.
 """
 from __future__ import annotations
@@ -56,7 +56,7 @@ class Task:
                                                              "spec": self.spec})
 
     def command(self) -> list[str]:
-        return [sys.executable, "-m", "orchestrator.jobs", str(self.run_dir)]
+        return [sys.executable, "-m", "orchestrator.running.jobs", str(self.run_dir)]
 
 
 def write_json_atomic(path: Path, obj: Any) -> Path:

@@ -1,8 +1,8 @@
-"""A warm process that forks jobs: `python -m orchestrator.executors.forkserver`.
+"""A warm process that forks jobs: `python -m orchestrator.running.executors.forkserver`.
 
 Why: a job's own start (Python, torch, the stereo library) costs seconds, more than a small evaluation or a
 demo training. The fork server imports all of that once, then forks one child per job; the child is exactly
-what `python -m orchestrator.jobs RUN_DIR` would be (own session, its run folder as working directory, its
+what `python -m orchestrator.running.jobs RUN_DIR` would be (own session, its run folder as working directory, its
 environment, output to job.log). It never initialises CUDA, so CUDA_VISIBLE_DEVICES set in a child still
 decides which GPUs that child sees. Protocol: JSON lines; the orchestrator writes {"run_dir", "env", "log"},
 the server answers {"pid"} and later {"exit": pid, "status": code or -signal}. The server dies with the
@@ -33,7 +33,7 @@ def _warm_up() -> None:
     from stereo.models import list_models
     import stereo.evaluate  # noqa: F401
     import stereo.train  # noqa: F401
-    import orchestrator.jobs  # noqa: F401
+    import orchestrator.running.jobs  # noqa: F401
     list_formats()
     list_models()
     # the optimizer's first construction imports torch._dynamo (seconds): do it once here
@@ -72,7 +72,7 @@ def _child(request: dict) -> None:
         if threads:
             import torch
             torch.set_num_threads(int(threads))
-        from orchestrator import jobs
+        from orchestrator.running import jobs
         code = jobs.main([request["run_dir"]])
     except BaseException:  # the job's own errors are in result.json; this is a failure to become the job
         import traceback

@@ -2,7 +2,7 @@
 back-ends (Slurm) behind the same interface. `create_executor(config)` picks one by name."""
 from __future__ import annotations
 
-from orchestrator.executors.base import Executor, Job, JobState, Task  # noqa: F401
+from orchestrator.running.executors.base import Executor, Job, JobState, Task  # noqa: F401
 
 
 def create_executor(config, **kwargs) -> Executor:
@@ -10,11 +10,11 @@ def create_executor(config, **kwargs) -> Executor:
     from stereo.errors import StereoError
     kind = config.executor.kind
     if kind == "local":
-        from orchestrator.executors.local import LocalExecutor
+        from orchestrator.running.executors.local import LocalExecutor
         return LocalExecutor.from_config(config, **kwargs)
     if kind == "slurm":
         try:
-            from orchestrator.executors import slurm
+            from orchestrator.running.executors import slurm
         except ImportError as exc:
             raise StereoError(f"the slurm executor is not available: {exc}") from None
         return slurm.SlurmExecutor.from_config(config, **kwargs)

@@ -19,8 +19,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from orchestrator.ranking import Candidate, rank
-from orchestrator.segments import SEGMENT, evaluations_of, segment_iterations, segment_key, subplan
+from orchestrator.results.ranking import Candidate, rank
+from orchestrator.planning.segments import SEGMENT, evaluations_of, segment_iterations, segment_key, subplan
 
 STRATEGIES = ("full", "halving")
 
@@ -150,7 +150,7 @@ def read_standing(store, config, dataset, trained_key: str, iteration: int, iter
         out.error = f"fine-tune {row.state if row else 'not planned'} at iteration {iteration}" + \
             (f": {reason}" if reason else "")
         return out
-    from orchestrator.results import headline
+    from orchestrator.results.current import headline
     metric = {b.benchmark: b.metric for b in config.benchmarks}   # the configured metric, read from the stored ones
     evs = {e.benchmark: e for e in store.evaluations(model_keys=[trained_key])
            if e.protocol.split("+")[0] == config.protocol and e.benchmark in benchmarks}
@@ -183,7 +183,7 @@ def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -
 
 def full_order(store, config, planner, singles) -> list[str] | None:
     """The full-budget ranking's order when every fine-tune and its evaluations are in the store, else None."""
-    from orchestrator.ranking import measured_candidates
+    from orchestrator.results.ranking import measured_candidates
     entries, failures = rank(measured_candidates(store, config, planner, singles),
                              [b.benchmark for b in config.benchmarks])
     return None if failures else [e["dataset"] for e in entries]
@@ -196,8 +196,8 @@ def run_halving(config, store, experiment_id: int, planned, *, keep: int = 3, et
                 level: float = 0.95, executor=None) -> tuple[int, dict]:
     """Successive halving over the rank plan `planned` (planned with the rungs' fractions); returns
     (exit code, {"entries", "failures", "budget", "rungs", "fidelity"})."""
-    from orchestrator.plan import check_runnable
-    from orchestrator.scheduler import execute, reset_nodes, summarize
+    from orchestrator.planning.plan import check_runnable
+    from orchestrator.running.scheduler import execute, reset_nodes, summarize
 
     planner, plan, base, singles = planned
     benchmarks = [b.benchmark for b in config.benchmarks]

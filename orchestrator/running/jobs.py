@@ -1,4 +1,5 @@
-"""What a job runs: `python -m orchestrator.jobs RUN_DIR` (local subprocess or Slurm) → `run_node(spec, run_dir)`.
+"""What a job runs: `python -m orchestrator.running.jobs RUN_DIR` (local subprocess or Slurm) → `run_node(spec,
+run_dir)`.
 
 A job reads `RUN_DIR/task.json`, calls the `stereo` library (or an external trainer), writes only into RUN_DIR
 and ends with `RUN_DIR/result.json` (atomically). It never touches the store: compute nodes need no database.
@@ -20,7 +21,7 @@ from typing import Callable
 
 from stereo.errors import StereoError, TrainingError
 
-from orchestrator.executors.base import RESULT_FILE, TASK_FILE, write_json_atomic
+from orchestrator.running.executors.base import RESULT_FILE, TASK_FILE, write_json_atomic
 
 HANDLERS: dict[str, Callable[[dict, Path], dict]] = {}
 ATTEMPTS_FILE = "attempts.jsonl"
@@ -95,7 +96,7 @@ def _torch_threads() -> None:
 
 
 def continue_from(checkpoint: str, run_dir: Path) -> None:
-    """Start this run folder from an earlier segment's checkpoint (orchestrator.segments): linked in as
+    """Start this run folder from an earlier segment's checkpoint (orchestrator.planning.segments): linked in as
     `last.pt` unless the folder already holds a checkpoint as far or further on. Checkpoints are replaced by
     rename, never rewritten in place, so a hard link never changes the segment's own file."""
     import shutil
@@ -135,7 +136,7 @@ def train_node(spec: dict, run_dir: Path) -> dict:
     dataset = _training_dataset(spec)
     schedule = dict(spec["schedule"])
     if model.get("train_command"):
-        from orchestrator.external import run_external_training
+        from orchestrator.running.external import run_external_training
         checkpoint = run_external_training(model, dataset, Path(init) if init else None, int(schedule["iters"]),
                                            run_dir, seed=int(spec.get("seed", 0)))
         return {"checkpoint": str(checkpoint), "iters": int(schedule["iters"]), "external": True}
@@ -171,7 +172,7 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
     dataset = build_dataset_from_spec(spec["dataset"], spec)
     save = run_dir / "predictions" if spec.get("save_predictions") else None
     if model_spec.get("predict_command"):
-        from orchestrator.external import run_external_predictions
+        from orchestrator.running.external import run_external_predictions
         pred_dir = run_dir / "external_predictions"
         checkpoint = trained.get("checkpoint")
         run_external_predictions(model_spec, Path(checkpoint) if checkpoint else None, dataset, pred_dir)
@@ -247,7 +248,7 @@ def _record_attempt(run_dir: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1:
-        print("usage: python -m orchestrator.jobs RUN_DIR", file=sys.stderr)
+        print("usage: python -m orchestrator.running.jobs RUN_DIR", file=sys.stderr)
         return 2
     run_dir = Path(argv[0]).resolve()
     _die_with_parent()
