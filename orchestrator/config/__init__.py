@@ -1,0 +1,28 @@
+"""The experiment configuration: `experiments.yaml` validated into typed, frozen objects.
+
+Why a hand-written validator: every mistake must name the YAML line and the key path (`train[3].root`, line 42),
+and unknown keys must be rejected (a typo such as `iter:` would otherwise silently train with the default).
+The YAML is read with `yaml.safe_load` semantics; the composed node tree supplies the line numbers.
+
+The rooms: `model` (what an experiment is: the frozen dataclasses), `reading` (file → YAML with lines, duplicate
+keys, `--set` overrides, command-line replacements), `parse` (the top level) with one module per section
+(`datasets`, `schedule`, `models`, `executor`, `store_url`), `reader` (typed access that fails at a key path) and
+`errors` (ConfigError, key paths and their lines). Import from here: `from orchestrator.config import ...`.
+"""
+from orchestrator.config.datasets import OPTION_KEYS
+from orchestrator.config.errors import ConfigError, key_path
+from orchestrator.config.model import (BENCHMARKS, CLIP_MODES, DEFAULT_CLIP, FINGERPRINT_MODES, HEADLINE_METRIC,
+                                       METRICS, TRAINER_CLIP, DatasetConfig, EvaluationConfig, ExecutorConfig,
+                                       ExperimentConfig, ModelConfig, PretrainConfig, ScheduleConfig,
+                                       TrackingConfig)
+from orchestrator.config.parse import parse_config
+from orchestrator.config.reading import (DEFAULT_CONFIG, DEMO_CONFIG, apply_override, config_path_from_args,
+                                         load_config, load_config_from_args)
+from orchestrator.config.schedule import RESERVED_ARGS, SCHEDULE_OWN_KEYS
+from orchestrator.config.store_url import STORE_URL_ENV
+
+__all__ = ["BENCHMARKS", "CLIP_MODES", "DEFAULT_CLIP", "DEFAULT_CONFIG", "DEMO_CONFIG", "FINGERPRINT_MODES",
+           "HEADLINE_METRIC", "METRICS", "OPTION_KEYS", "RESERVED_ARGS", "SCHEDULE_OWN_KEYS", "STORE_URL_ENV",
+           "TRAINER_CLIP", "ConfigError", "DatasetConfig", "EvaluationConfig", "ExecutorConfig", "ExperimentConfig",
+           "ModelConfig", "PretrainConfig", "ScheduleConfig", "TrackingConfig", "apply_override",
+           "config_path_from_args", "key_path", "load_config", "load_config_from_args", "parse_config"]
