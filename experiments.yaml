@@ -15,6 +15,7 @@ protocol: stereo-anything
 model:
   name: nmrf-swint
   args: {}
+  # args: {backbone_weights: checkpoints/swin_tiny_patch4_window7_224.pth}   # upstream's ImageNet start (docs/RECIPE.md)
   # An external code base instead (OpenStereo, your own): both templates, argument lists with placeholders
   # {train_list} {init} {iters} {out} / {images_list} {pred_dir} {checkpoint}.
   # train_command: [python, tools/train.py, --list, "{train_list}", --init, "{init}", --iters, "{iters}", --out, "{out}"]

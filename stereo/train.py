@@ -22,6 +22,7 @@ import json
 import math
 import random
 import time
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -205,6 +206,10 @@ def _set_rng_state(state: dict[str, Any], use_cuda: bool) -> None:
     random.setstate((py[0], tuple(py[1]), py[2]))
 
 
+class RandomStartWarning(UserWarning):
+    """Training starts from random weights where the model's published recipe starts from pre-trained ones."""
+
+
 # --- pieces of the run --------------------------------------------------------------------------------------
 
 def _build_model(config: TrainConfig) -> torch.nn.Module:
@@ -386,6 +391,8 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
     model = _build_model(config)
     if ckpt is None and config.init:
         load_into(model, config.init, config.model, role="init checkpoint")  # any layout; builds nothing it names
+    elif ckpt is None and getattr(model, "random_init_warning", None) and info.rank == 0:
+        warnings.warn(model.random_init_warning, RandomStartWarning, stacklevel=2)  # e.g. NMRF without ImageNet
     if ckpt is not None:
         load_weights(model, ckpt["model_state"], source=f"checkpoint {resume_path}")
     model.to(device)

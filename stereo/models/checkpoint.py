@@ -31,7 +31,8 @@ LAYOUTS = ("stereo", "openstereo", "state_dict")
 DDP_PREFIX = "module."
 # model arguments that only choose initial weights (e.g. a local ImageNet backbone file): a model rebuilt to
 # receive a checkpoint's weights is built without them, so the file need not exist where the checkpoint is used
-INIT_ONLY_ARGS = ("pretrained_backbone",)
+# (`pretrained_backbone`: LightStereo's old name for `backbone_weights`)
+INIT_ONLY_ARGS = ("backbone_weights", "pretrained_backbone")
 SHOWN_KEYS = 5
 
 

@@ -64,6 +64,7 @@ class Backbone(nn.Module):
         if backbone not in TRUNKS:
             raise ModelError(f"LightStereo backbone {backbone!r} unknown; choose {', '.join(TRUNKS)}")
         timm_name, channels = TRUNKS[backbone]
+        self.timm_name = timm_name
         trunk = import_timm().create_model(timm_name, pretrained=False, features_only=True)
         if pretrained:
             load_imagenet_weights(trunk, pretrained, timm_name)

@@ -42,9 +42,15 @@ def context_upsample(disp_low: torch.Tensor, weights: torch.Tensor, scale: int =
 class LightStereo(nn.Module):
     """LightStereo: timm backbone + FPN, 1/4 correlation, MobileNetV2 aggregation with left attention."""
 
+    random_init_warning: str | None = None   # what training from scratch deviates from (without backbone_weights)
+
     def __init__(self, max_disp: int = 192, backbone: str = "MobileNetv2", expanse_ratio: int = 4,
-                 aggregation_blocks=(1, 2, 4), left_att: bool = True, pretrained_backbone: str | None = None):
+                 aggregation_blocks=(1, 2, 4), left_att: bool = True, backbone_weights: str | None = None,
+                 pretrained_backbone: str | None = None):
         super().__init__()
+        if backbone_weights and pretrained_backbone:
+            raise ModelError("LightStereo: give the ImageNet backbone file once, as backbone_weights "
+                             "(pretrained_backbone is its old name)")
         if max_disp != 4 * COST_CHANNELS:
             raise ModelError(f"LightStereo: max_disp must be {4 * COST_CHANNELS} (its aggregation is built for "
                              f"{COST_CHANNELS} disparity channels at 1/4), got {max_disp}")
@@ -52,7 +58,11 @@ class LightStereo(nn.Module):
             raise ModelError(f"LightStereo: aggregation_blocks needs three counts >= 1, got {aggregation_blocks}")
         self.max_disp = max_disp
         self.left_att = left_att
-        self.backbone = Backbone(backbone, pretrained_backbone)
+        self.backbone = Backbone(backbone, backbone_weights or pretrained_backbone)
+        if not (backbone_weights or pretrained_backbone):   # upstream's trunk starts from timm's ImageNet weights
+            self.random_init_warning = (f"LightStereo is trained from random weights: upstream starts its "
+                                        f"{self.backbone.timm_name} trunk from ImageNet; give a local timm file "
+                                        f"as the model argument backbone_weights: FILE to follow it")
         channels = self.backbone.output_channels
         self.cost_agg = Aggregation(COST_CHANNELS, left_att, list(aggregation_blocks), expanse_ratio, channels)
         self.refine_1 = nn.Sequential(

@@ -11,12 +11,17 @@ from torch import nn
 
 from stereo.models import register_model
 from stereo.models.nmrf.backbone import SwinAdaptor
+from stereo.models.nmrf.imagenet import load_swin_imagenet
 from stereo.models.nmrf.inference import Inference, InferenceLayer
 from stereo.models.nmrf.layers import MLP, init_linear_and_norm
 from stereo.models.nmrf.loss import nmrf_loss
 from stereo.models.nmrf.optim import param_groups
 from stereo.models.nmrf.proposal import DPN, correlation_volume
 from stereo.models.nmrf.refinement import Refinement, RefinementLayer
+
+RANDOM_START_WARNING = ("nmrf-swint is trained from random weights: upstream starts NMRF's SceneFlow pre-training "
+                        "from an ImageNet Swin-T (swin_tiny_patch4_window7_224); give a local copy as the model "
+                        "argument backbone_weights: FILE to follow it (docs/RECIPE.md)")
 
 
 def _feature_head(feat_dim: int, out_dim: int) -> nn.Sequential:
@@ -38,12 +43,13 @@ class NMRF(nn.Module):
     """NMRF-Stereo with a Swin-T backbone (OpenStereo's NMRF-SwinT SceneFlow configuration)."""
 
     needs_superpixels = True  # the trainer passes `super_pixel_label` (LSC labels of the left crop) to `loss`
+    random_init_warning: str | None = None   # what training from scratch deviates from (set without backbone_weights)
 
     def __init__(self, num_proposals: int = 4, max_disp: int = 320, num_infer_layers: int = 5,
                  num_refine_layers: int = 5, infer_embed_dim: int = 128, infer_n_heads: int = 4, mlp_ratio: float = 4,
                  window_size: int = 6, refine_window_size: int = 4, out_channels: int = 128, divis_by: int = 32,
                  backbone_drop_path: float = 0.4, drop_path: float = 0.0, dropout: float = 0.0,
-                 loss_max_disp: float = 192):
+                 loss_max_disp: float = 192, backbone_weights: str | None = None):
         super().__init__()
         self.register_buffer("device_indicator_tensor", torch.empty(0))
         backbone = SwinAdaptor(out_channels=out_channels, drop_path_rate=backbone_drop_path)
@@ -72,6 +78,10 @@ class NMRF(nn.Module):
         self.dpn = DPN(cost_group=4, num_proposals=num_proposals, feat_dim=out_channels, context_dim=64,
                        num_prop_layers=5, prop_embed_dim=128, mlp_ratio=4, split_size=1, prop_n_heads=4)
         self.image_encoder = backbone
+        if backbone_weights:
+            load_swin_imagenet(backbone.backbone, backbone_weights)
+        else:   # upstream's SceneFlow pre-training starts from ImageNet Swin-T weights (docs/RECIPE.md)
+            self.random_init_warning = RANDOM_START_WARNING
 
     @staticmethod
     def _init_weights(m):
