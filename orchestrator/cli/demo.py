@@ -37,6 +37,8 @@ def register(subparsers) -> None:
     p.add_argument("--retry-failed", action="store_true", help="run failed nodes again")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout: the outcome")
+    from orchestrator.cli._dryrun import add_dry_run_argument
+    add_dry_run_argument(p)
     p.set_defaults(func=run)
 
 
@@ -94,7 +96,33 @@ def _store_stats(config, store, experiment_id: int, quiet: bool) -> None:
             print(f"stats   {ds.name}", file=sys.stderr)
 
 
+def dry_run(args) -> int:
+    """The demo's plan without rendering its corpus or writing demo.yaml (stand-ins not rendered yet are listed
+    as missing roots: the demo renders them first)."""
+    import dataclasses
+    import tempfile
+    from orchestrator.cli import _dryrun
+    from orchestrator.config import load_config
+    from orchestrator.demo.corpus import build_demo_corpus
+    results = Path(args.results or "results")
+    corpus = build_demo_corpus(results / "demo-data", quick=args.quick, render=False)
+    slots = max(1, min(4, os.cpu_count() or 1))
+    data = demo_config(corpus, args.quick, slots)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "demo.yaml"
+        path.write_text(yaml.safe_dump(data, sort_keys=False, allow_unicode=True))
+        config = load_config(path, getattr(args, "overrides", None) or (), results_dir=results,
+                             store_url=getattr(args, "store", None), executor=getattr(args, "executor", None))
+    config = dataclasses.replace(config, path=results / "demo.yaml")
+    notes = [f"the demo renders {len(corpus['to_render'])} stand-in set(s) first (their roots are listed as "
+             f"missing above)"] if corpus.get("to_render") else []
+    notes.append("the demo then writes its report (`orchestrate report`): no training, no evaluation")
+    return _dryrun.run(args, config, "demo", up_to=min(args.up_to, len(config.train)), notes=notes)
+
+
 def run(args) -> int:
+    if args.dry_run:
+        return dry_run(args)
     from orchestrator.cli.mix import run_mix
     from orchestrator.config import load_config_from_args
     from orchestrator.demo.corpus import build_demo_corpus

@@ -108,6 +108,11 @@ def run(args) -> int:
     if args.up_to > len(config.train) or args.up_to < 1:
         raise StereoError(f"--up-to must be between 1 and the number of training datasets ({len(config.train)}), "
                           f"got {args.up_to}")
+    if args.dry_run:
+        if args.use_imported_ranking:
+            raise StereoError("--dry-run plans from the measured ranking; leave out --use-imported-ranking")
+        from orchestrator.cli import _dryrun
+        return _dryrun.run(args, config, "mix", up_to=args.up_to)
     if args.use_imported_ranking:
         from orchestrator.planning.plan import preflight
         preflight(config)

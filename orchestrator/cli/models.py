@@ -1,5 +1,6 @@
-"""`orchestrate models list | import-checkpoint`: the built-in models, and bringing foreign weights (OpenStereo's
-model zoo, plain state dicts) into the project's checkpoint format with their provenance."""
+"""`orchestrate models list | import-checkpoint | bench`: the built-in models, bringing foreign weights (OpenStereo's
+model zoo, plain state dicts) into the project's checkpoint format with their provenance, and step timings for
+dry-run estimates."""
 from __future__ import annotations
 
 import argparse
@@ -52,11 +53,68 @@ def register(subparsers) -> None:
     imp.add_argument("--out", required=True, metavar="DST", help="where to write the checkpoint in our format")
     imp.add_argument("--force", action="store_true", help="replace DST if it exists")
     imp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    bench = actions.add_parser(
+        "bench", help="measure a model's training-step and evaluation seconds; store them for dry runs",
+        description="Times the trainer's own step (forward, the model's loss, backward, clipping, AdamW) on a fixed "
+                    "synthetic batch of --batch x --crop, and one evaluation forward of a pair at the crop size, "
+                    "on --device; the medians are stored (by model, device name, batch, crop and precision, a "
+                    "later measurement replacing an earlier one) in the store of the located configuration (else "
+                    "--store / RESULTS/experiments.db). `rank|mix|demo --dry-run` turn them into hours. The data "
+                    "loader is not timed.",
+        epilog="Examples:\n  orchestrate models bench corr2d-s --device cpu --batch 2 --crop 96x192\n"
+               "  orchestrate models bench nmrf-swint --device cuda --batch 2 --crop 352x640 --precision bf16\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    bench.add_argument("name", metavar="NAME", help="a registered model (models list)")
+    bench.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when present, else cpu)")
+    bench.add_argument("--batch", type=int, default=2, help="training batch size on this device (default 2)")
+    bench.add_argument("--crop", default="256x512", metavar="HxW", help="training crop and evaluation size "
+                                                                        "(default 256x512)")
+    bench.add_argument("--steps", type=int, default=5, help="timed training steps, after 2 warm-up steps (default 5)")
+    bench.add_argument("--precision", default="fp32", choices=("fp32", "bf16", "fp16"),
+                       help="fp32, or the trainer's CUDA autocast (amp) bf16 / fp16 (default fp32)")
+    bench.add_argument("--model-args", default=None, metavar="JSON", help="model arguments as a JSON object")
+    bench.add_argument("--json", action="store_true", help="print one JSON object on stdout: the measurement")
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
-    return {"list": run_list, "import-checkpoint": run_import}[args.models_action](args)
+    return {"list": run_list, "import-checkpoint": run_import, "bench": run_bench}[args.models_action](args)
+
+
+def run_bench(args) -> int:
+    from orchestrator.cli.train import parse_crop
+    from stereo.errors import StereoError
+    crop = parse_crop(args.crop)
+    if args.batch < 1 or args.steps < 1:
+        raise StereoError(f"--batch and --steps must be at least 1, got --batch {args.batch}, --steps {args.steps}")
+    model_args = parse_model_args(args.model_args) if args.model_args else {}
+    from stereo.timing import measure_step, resolve_device
+    device = resolve_device(args.device)        # an absent device is refused before anything is built
+    from stereo.models import list_models
+    if args.name not in list_models() and ":" not in args.name:
+        raise ModelError(f"unknown model {args.name!r}; known: {', '.join(list_models())}")
+    from orchestrator.cli._locate import locate
+    from orchestrator.store import Store
+    from orchestrator.running import timings
+    url = locate(args).store_url
+    store = Store(url, create=True)             # opened first: a store that cannot be written fails in a second
+    try:
+        measured = measure_step(args.name, model_args, device=str(device), batch=args.batch, crop=crop,
+                                precision=args.precision, steps=args.steps)
+        timings.record(store, measured)
+    finally:
+        store.close()
+    from orchestrator.secrets import mask_url
+    measured["store"] = mask_url(url)
+    if args.json:
+        emit_json(measured)
+        return 0
+    train = (f"{measured['train_step_s']:.4g} s per training step" if measured["train_step_s"] is not None
+             else "no training step (not trainable)")
+    print(f"{args.name} on {measured['device_name']}, batch {args.batch}, crop {crop[0]}x{crop[1]}, "
+          f"{args.precision}: {train}, {measured['eval_s']:.4g} s per evaluation pair (median of {args.steps}); "
+          f"stored in {measured['store']}")
+    return 0
 
 
 def parameter_count(model) -> int:

@@ -17,6 +17,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                              "(evaluate) or a row label, with everything that depends on it (repeatable)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout: the outcome")
+    from orchestrator.cli._dryrun import add_dry_run_argument
+    add_dry_run_argument(parser)
 
 
 def register(subparsers) -> None:
@@ -50,15 +52,21 @@ def model_metrics(store, model_key: str, config) -> dict[str, float | None]:
             for e in store.evaluations(model_keys=[model_key])}
 
 
-def plan_rank(config, fractions=(), paused=None):
+def plan_rank(config, fractions=(), paused=None, dry_run=False):
     """Plan (datasets checked, fingerprints taken) before anything is stored or started:
     (planner, plan, baseline node, singles) of the ranking model; with several models the plan also holds
     every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
     `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
-    rungs); `paused`: {fine-tune key: fractions of its stored segments} (`budget.stored_fractions`)."""
-    from orchestrator.planning.plan import model_planners, preflight
-    preflight(config)
+    rungs); `paused`: {fine-tune key: fractions of its stored segments} (`budget.stored_fractions`);
+    `dry_run`: missing dataset roots and checkpoints are planned around (`Planner.dry_run`), not refused."""
+    from orchestrator.planning.plan import check_runnable, model_planners, preflight
+    if dry_run:
+        check_runnable(config)
+    else:
+        preflight(config)
     planner, *others = model_planners(config)
+    for p in (planner, *others):
+        p.dry_run = dry_run
     planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
     planner.extra_fractions = dict(paused or {})
     plan, base, singles = planner.rank_plan()
@@ -174,6 +182,9 @@ def run(args) -> int:
         from orchestrator.config import ConfigError
         raise ConfigError(f"--budget halving needs --eta > 1 and --keep >= 1 "
                           f"(got --eta {args.eta}, --keep {args.keep})")
+    if args.dry_run:
+        from orchestrator.cli import _dryrun
+        return _dryrun.run(args, config, "rank")
     planned = plan_rank(config)
     store = open_store(config)
     try:

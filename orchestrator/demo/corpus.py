@@ -449,7 +449,7 @@ def _render_set(standin: StandIn, folder: Path, fmt: str, count: int, seed: int,
             partial.rename(folder)
             return
         except OSError:
-            if _read_stamp(folder) != recipe:  # not another demo's identical result: a real failure
+            if render and _read_stamp(folder) != recipe:  # not another demo's identical result: a real failure
                 raise
     shutil.rmtree(partial, ignore_errors=True)
 
@@ -474,16 +474,18 @@ def _spec(standin: StandIn, folder: Path, fmt: str, count: int) -> dict:
     return spec
 
 
-def build_demo_corpus(root: Path, quick: bool, progress=None, seed: int = 0) -> dict:
+def build_demo_corpus(root: Path, quick: bool, progress=None, seed: int = 0, render: bool = True) -> dict:
     """Render (or reuse) every stand-in under `root` and describe them as plain data.
 
     Returns {"pretrain": spec, "train": [11 specs], "benchmarks": [4 specs]}; a spec is {"name", "label",
     "format", "root", "options", "metadata"} (benchmarks add "benchmark"). A stand-in folder whose stamp
     records the same recipe is reused untouched, so dataset fingerprints, and every result keyed on them,
-    survive a second `orchestrate demo`. `quick` renders a handful of samples per set.
+    survive a second `orchestrate demo`. `quick` renders a handful of samples per set. `render=False` only
+    describes them (a dry run: nothing is written; a set not rendered yet has no folder).
     """
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
+    if render:
+        root.mkdir(parents=True, exist_ok=True)
     out: dict[str, Any] = {"pretrain": None, "train": [], "benchmarks": []}
     for role, standins in (("pretrain", (PRETRAIN,)), ("train", TRAIN), ("benchmarks", BENCHMARKS)):
         for standin in standins:
@@ -492,12 +494,17 @@ def build_demo_corpus(root: Path, quick: bool, progress=None, seed: int = 0) -> 
             folder = root / ("quick" if quick else "full") / standin.name
             recipe = _recipe(standin, fmt, count, seed)
             if _read_stamp(folder) != recipe:
-                _render_set(standin, folder, fmt, count, seed, recipe, progress)
+                if not render:
+                    out.setdefault("to_render", []).append(standin.name)
+                else:
+                    _render_set(standin, folder, fmt, count, seed, recipe, progress)
             spec = _spec(standin, folder, fmt, count)
             if role == "pretrain":
                 out["pretrain"] = spec
             else:
                 out[role].append(spec)
+    if not render:
+        return out
     (root / "README.txt").write_text(
         "Demo corpus of `orchestrate demo`: procedural stand-ins rendered by stereo.datasets.synthetic.\n"
         "None of these folders holds real data; each README.txt says which dataset it stands in for.\n")

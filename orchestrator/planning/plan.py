@@ -174,11 +174,14 @@ class Planner:
         # fractions of a schedule at which fine-tunes and mixes are also evaluated (orchestrator.planning.segments)
         self.fractions: tuple[float, ...] = tuple(config.evaluation.at)
         self.extra_fractions: dict[str, tuple[float, ...]] = {}   # per model node key: its paused segments
+        # a dry run plans around data and checkpoints that are not there (orchestrator.results.dryrun): their identity is
+        # a placeholder naming the missing path, so the nodes depending on them match nothing stored
+        self.dry_run = False
 
     def for_model(self, model: ModelConfig) -> "Planner":
         """A planner of another configured model sharing this one's dataset fingerprints and synth nodes."""
         other = Planner(self.config, model)
-        other._identity, other._synth = self._identity, self._synth
+        other._identity, other._synth, other.dry_run = self._identity, self._synth, self.dry_run
         return other
 
     def _tag(self, text: str, sep: str = "") -> str:
@@ -212,6 +215,9 @@ class Planner:
             synth = self.synth_node(ds)
             if synth is not None:
                 ident = {"format": ds.format, "options": options, "synth": synth.key}
+            elif self.dry_run and not ds.root.exists():
+                ident = {"format": ds.format, "options": options, "missing": str(ds.root)}
+                self.config.fingerprints.setdefault(ident_key, (f"missing:{ds.root}", []))
             else:
                 self.config.check_roots([ds])
                 ident = {"format": ds.format, "options": options, "fingerprint": dataset_fingerprint(self.config, ds)}
@@ -270,12 +276,14 @@ class Planner:
         label = cfg.pretrain.label
         ckpt = self.model.pretrain_checkpoint or cfg.pretrain.checkpoint
         if ckpt is not None:
-            if not ckpt.is_file():
+            if not ckpt.is_file() and not self.dry_run:
                 where = (f"models[{cfg.models.index(self.model)}].pretrain.checkpoint"
                          if self.model.pretrain_checkpoint else "pretrain.checkpoint")
                 raise ConfigError(f"{where} {ckpt} does not exist", source=str(cfg.path), key=where)
-            self._check_pretrain_checkpoint(ckpt)
-            inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": file_digest(ckpt)}
+            if ckpt.is_file():
+                self._check_pretrain_checkpoint(ckpt)
+            digest = file_digest(ckpt) if ckpt.is_file() else f"missing:{ckpt}"
+            inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": digest}
             return PlanNode(key=content_key(inputs), kind="pretrain", name=self._tag(f"pretrain:{label}"),
                             spec={"kind": "pretrain", "model": self.model.to_spec(),
                                   "model_label": self.model.display, "checkpoint": str(ckpt)},

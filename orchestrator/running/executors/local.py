@@ -40,6 +40,15 @@ def detect_gpus() -> list[str]:
         return []
 
 
+def local_resources(config, gpu_ids: list[str] | None = None) -> tuple[list[str], int, int | None]:
+    """(GPU ids, CPU slots, torch threads per CPU run) the local executor uses for a configuration."""
+    ex = config.executor
+    gpus = [] if ex.gpus == 0 else (detect_gpus() if gpu_ids is None else gpu_ids)
+    slots = ex.slots or (1 if not gpus else max(1, (os.cpu_count() or 2) // 4))
+    threads = ex.threads or (max(1, (os.cpu_count() or 1) // slots) if not gpus else None)
+    return gpus, slots, threads
+
+
 def _parent_death_signal() -> None:
     """In a child before exec: receive SIGTERM when the orchestrator dies (Linux)."""
     if sys.platform.startswith("linux"):
@@ -229,11 +238,8 @@ class LocalExecutor(Executor):
 
     @classmethod
     def from_config(cls, config, gpu_ids: list[str] | None = None) -> "LocalExecutor":
-        ex = config.executor
-        gpus = [] if ex.gpus == 0 else (detect_gpus() if gpu_ids is None else gpu_ids)
-        slots = ex.slots or (1 if not gpus else max(1, (os.cpu_count() or 2) // 4))
-        threads = ex.threads or (max(1, (os.cpu_count() or 1) // slots) if not gpus else None)
-        return cls(gpus, ex.gpus, slots, threads).start()
+        gpus, slots, threads = local_resources(config, gpu_ids)
+        return cls(gpus, config.executor.gpus, slots, threads).start()
 
     def capacity(self) -> int:
         return len(self.gpu_ids) + self.cpu_slots if self.gpu_ids else self.cpu_slots

@@ -1,0 +1,87 @@
+"""`--dry-run` of rank, mix and demo: the command's own plan, compared with the store, printed or as JSON
+(`orchestrator.results.dryrun`). The store is opened only when it exists, and only read; nothing is rendered."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from orchestrator.cli.common import emit_json
+
+
+def add_dry_run_argument(parser) -> None:
+    parser.add_argument("--dry-run", action="store_true",
+                        help="print what would run, what the store already holds, the checkpoints it needs and the "
+                             "estimated time (from `orchestrate models bench` measurements), then stop: nothing is "
+                             "started, stored or written; missing dataset roots are listed, not refused")
+
+
+def open_existing(config):
+    """The configuration's store for reading, or None when it does not exist yet (nothing is created)."""
+    from orchestrator.store import Store
+    url = config.store
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).exists():
+        return None
+    return Store(url, create=False, retry_seconds=config.store_retry_seconds)
+
+
+def rank_plan(config, args):
+    """The plan `rank` would run (halving plans its rungs too: an upper bound of what it trains)."""
+    from orchestrator.cli.rank import plan_rank
+    fractions = ()
+    if getattr(args, "budget", "full") == "halving":
+        from orchestrator.results import budget
+        fractions = budget.rungs(config, args.eta)
+    return plan_rank(config, fractions, dry_run=True)
+
+
+def mix_plan(config, args, store, up_to: int):
+    """(plan, notes) of `mix --up-to K`: its mixes from the stored ranking, or, when `mix` would run `rank` first,
+    the rank plan and mixes in the configured order (their keys depend on the ranking: placeholders)."""
+    from orchestrator.planning.plan import Plan
+    from orchestrator.results.current import current_results
+    planned = rank_plan(config, args)
+    rank_nodes = planned[1]
+    notes, order, ranking_id, plan = [], None, None, Plan()
+    experiment = store.experiment(config.name) if store is not None else None
+    if experiment is not None:
+        current = current_results(store, config, experiment.id, planned=planned)
+        if current.ranking is not None and current.ranking.entries:
+            order, ranking_id = [e["dataset"] for e in current.ranking.entries], current.ranking.id
+        else:
+            notes.append(f"mix runs `rank` first: {current.ranking_problem or 'the stored ranking ranks nothing'}")
+    else:
+        notes.append("mix runs `rank` first: no ranking is stored yet")
+    if order is None:
+        plan.extend(rank_nodes)
+        order = [d.name for d in config.train]
+        notes.append(f"the ranking decides which datasets MIX_1..MIX_{up_to} hold: their nodes are counted in the "
+                     f"configured order (keys are placeholders until the ranking exists)")
+    elif up_to > len(order):
+        from stereo.errors import StereoError
+        raise StereoError(f"--up-to {up_to} is larger than the number of ranked datasets ({len(order)})")
+    from orchestrator.planning.plan import model_planners
+    for p in model_planners(config):
+        p.dry_run = True
+        plan.extend(p.mix_plan(order, up_to, ranking_id)[0])
+    return plan, notes
+
+
+def run(args, config, command: str, *, up_to: int | None = None, notes=()) -> int:
+    """Plan, compare with the store, print (or --json) and return 0. Errors of the configuration raise as the
+    command itself would (exit 2)."""
+    from orchestrator.results.dryrun import print_summary, summary
+    store = open_existing(config)
+    try:
+        if command == "rank":
+            plan, extra = rank_plan(config, args)[1], []
+        else:
+            plan, extra = mix_plan(config, args, store, up_to)
+        out = summary(config, command, plan, store, retry_failed=getattr(args, "retry_failed", False),
+                      rerun=getattr(args, "rerun", None) or (), notes=[*notes, *extra])
+    finally:
+        if store is not None:
+            store.close()
+    if getattr(args, "json", False):
+        emit_json(out)
+    else:
+        print_summary(out)
+    return 0
