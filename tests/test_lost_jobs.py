@@ -108,6 +108,41 @@ def test_a_job_lost_more_often_than_allowed_fails_with_what_happened(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_stalled_orchestrator_that_wakes_leaves_the_reattached_job_alone(tmp_path):
+    """An orchestrator stopped past its lease (SIGSTOP: a frozen VM, a long GC pause) loses its node to a second
+    one, which re-attaches to the running job; when the first wakes it must not cancel that job, and the node's
+    attempts stay at 1 (a change of owner is not a failed job)."""
+    store, a, pretrain, run_dir = _start_rank(tmp_path, 3, extra={"executor.lease_seconds": 2,
+                                                                  "executor.heartbeat_seconds": 0.3})
+    b = None
+    try:
+        _, job = _wait("the job", lambda: _fork_server_and_job(a.pid, run_dir), a, timeout=120)
+        _wait("some training", lambda: (run_dir / "log.jsonl").exists() and len(_iters(run_dir)) > 5, a)
+        os.kill(a.pid, signal.SIGSTOP)
+        owner = store.node(pretrain.key).lease_owner
+        cfg = next(tmp_path.glob("*.yaml"))
+        b = subprocess.Popen([sys.executable, "-m", "orchestrator", "--config", str(cfg), "rank", "--quiet"],
+                             env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
+        _wait("the second orchestrator's claim", lambda: store.node(pretrain.key).lease_owner != owner, b)
+        time.sleep(1.0)                                      # it re-attaches right after its claim
+        os.kill(a.pid, signal.SIGCONT)
+        _wait("the first orchestrator's heartbeat", lambda: len(_iters(run_dir)) > 0 and time.sleep(2) is None, a)
+        assert Path(f"/proc/{job}").exists() or store.node(pretrain.key).state == DONE, "the re-attached job died"
+        _, err_b = b.communicate(timeout=300)
+        _, err_a = a.communicate(timeout=300)
+    finally:
+        for p in (a, b):
+            if p is not None and p.poll() is None:
+                os.kill(p.pid, signal.SIGCONT)
+                p.kill()
+    assert (a.returncode, b.returncode) == (0, 0), (err_a.decode()[-2000:], err_b.decode()[-2000:])
+    node = store.node(pretrain.key)
+    assert node.state == DONE and node.attempts == 1
+    assert len((run_dir / "attempts.jsonl").read_text().splitlines()) == 1   # one job ever started
+    assert _iters(run_dir) == list(range(1, 301))
+
+
+@pytest.mark.slow
 def test_a_store_that_stays_locked_ends_the_orchestrator_with_exit_1(tmp_path):
     store, proc, pretrain, run_dir = _start_rank(tmp_path, 3, extra={"store": {"retry_seconds": 2}})
     con = None

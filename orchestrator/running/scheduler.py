@@ -243,6 +243,7 @@ class Scheduler:
         self._attempted: set[str] = set()
         self._held: set[str] = set()       # claimed keys whose leases the heartbeat thread renews
         self._lost: set[str] = set()       # keys whose lease another orchestrator took
+        self._handed: dict[str, Job] = {}  # our jobs of those keys: left running for the new owner
         self._lock = threading.Lock()
         self.view: StateView | None = None
         self._unavailable: StoreUnavailable | None = None   # set by the heartbeat thread
@@ -361,7 +362,8 @@ class Scheduler:
         job = None
         if before == RUNNING and info.job_id:  # taken over from a dead orchestrator: its job may live on
             job = self.executor.attach(info.job_id, task)
-            if job is not None:
+            if job is not None:   # the same job goes on: not a new attempt
+                self.store.continue_attempt(node.key, self.owner)
                 display.event(f"attach  {node.name} (job {job.job_id})")
         if job is None:
             try:
@@ -415,12 +417,13 @@ class Scheduler:
                 raise self._unavailable
             with self._lock:
                 lost, self._lost = self._lost, set()
-            for key in lost:  # our lease was taken (we stalled past it): stop duplicating the work
+            for key in lost:  # our lease was taken (we stalled past it): the new owner may have re-attached
                 self._drop(key)
                 job = self.running.pop(key, None)
                 if job is not None:
-                    display.event(f"lost    {plan.nodes[key].name}: another orchestrator took it over")
-                    job.cancel()
+                    display.event(f"lost    {plan.nodes[key].name}: another orchestrator took it over "
+                                  f"(its job {job.job_id} is left to it)")
+                    self._handed[key] = job
                 view.recheck([key])
             for key, job in list(self.running.items()):
                 if job.done():
@@ -432,6 +435,7 @@ class Scheduler:
             if tick:
                 view.refresh()
                 self._recheck_expired(plan, view)
+                self._watch_handed(plan, display)
                 next_refresh = now + self.store_poll
             started = False
             if view.version != seen_version or tick:
@@ -452,7 +456,7 @@ class Scheduler:
             display.update(done, {k: (plan.nodes[k], self.runs_dir / k) for k in self.running})
             if started:
                 continue
-            if not self.running and self._finished(plan, view, blocked):
+            if not self.running and not self._handed and self._finished(plan, view, blocked):
                 report = RunReport(ran=ran)
                 failed = [k for k in plan.nodes if view.state(k) != DONE and k not in blocked]
                 errors = {n.key: n.error for n in self.store.nodes(failed)} if failed else {}
@@ -501,6 +505,20 @@ class Scheduler:
 
     def _finished(self, plan: Plan, view: StateView, blocked: set[str]) -> bool:
         return all(view.state(k) == DONE or k in blocked or self._final_failure(k, view) for k in plan.nodes)
+
+    def _watch_handed(self, plan: Plan, display: Display) -> None:
+        """Jobs whose lease another orchestrator took are never cancelled while the node names them (the new
+        owner re-attached, or is about to try); only once it runs a job of its own is ours a duplicate."""
+        for key, job in list(self._handed.items()):
+            if job.done():
+                del self._handed[key]
+                continue
+            row = self.store.node(key)
+            if row is not None and row.job_id and row.job_id != job.job_id:
+                display.event(f"stop    {plan.nodes[key].name}: its new owner runs job {row.job_id}; ours "
+                              f"({job.job_id}) would duplicate it")
+                job.cancel()
+                del self._handed[key]
 
     def _stop_all(self, display: Display) -> None:
         """Ctrl-C / SIGTERM: stop our jobs and mark their nodes interrupted (their checkpoints stay)."""

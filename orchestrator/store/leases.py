@@ -130,6 +130,15 @@ class LeaseQueries(StoreBase):
                    for name, path in (ev.get("predictions") or {}).items()])
 
     @retrying
+    def continue_attempt(self, key: str, owner: str) -> None:
+        """A claim that took over a live job (re-attached) continues that job's attempt: attempts count jobs
+        that failed, not changes of owner (`claim` counted one)."""
+        with self.session() as s:
+            s.execute(update(Node).where(Node.key == key, Node.lease_owner == owner, Node.state == RUNNING,
+                                         Node.attempts > 1)
+                      .values(attempts=Node.attempts - 1).execution_options(synchronize_session=False))
+
+    @retrying
     def release(self, key: str, owner: str, state: str = INTERRUPTED, error: str | None = None) -> bool:
         """Give a claimed node back (Ctrl-C, a lost job to retry) so another run can take it; the outcome is kept
         as an attempt. False when `owner` no longer held it."""
