@@ -36,10 +36,42 @@ def postgres_url() -> str:
     return url
 
 
-@pytest.fixture(scope="session")
-def slurm_cluster() -> None:
-    """A reachable Slurm cluster with accounting (`sacct`), as `.ci/slurm-single-node.sh start` sets up."""
+def slurm_problem(timeout: float = 15.0) -> str | None:
+    """Why no Slurm cluster can run the tests here (None: a controller answers `scontrol ping` and accounting
+    answers `sacct`). Installed client tools without a controller are the common case on a workstation."""
+    import re
     import shutil
     import subprocess
-    ok = bool(shutil.which("sbatch")) and subprocess.run(["scontrol", "ping"], capture_output=True, text=True).stdout.count("UP") > 0
-    require(ok, "a Slurm cluster (`bash .ci/slurm-single-node.sh start`)")
+    if not shutil.which("sbatch"):
+        return "sbatch is not installed"
+
+    def ask(cmd: list[str]) -> tuple[int | None, str]:
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        except FileNotFoundError:
+            return None, f"{cmd[0]} is not installed"
+        except subprocess.TimeoutExpired:
+            return None, f"`{' '.join(cmd)}` did not answer within {timeout:g} s"
+        return proc.returncode, (proc.stdout + proc.stderr).strip()
+
+    code, text = ask(["scontrol", "ping"])
+    if code is None or not re.search(r"\bis UP\b", text):
+        first = text.splitlines()[0] if text else f"exit status {code}"
+        return f"sbatch is installed but no Slurm controller answers (scontrol ping: {first})"
+    code, text = ask(["sacct", "--noheader", "-X", "-n", "--starttime", "now"])
+    if code != 0:
+        first = text.splitlines()[0] if text else f"exit status {code}"
+        return f"a Slurm controller answers but accounting does not (sacct: {first})"
+    return None
+
+
+@pytest.fixture(scope="session")
+def slurm_cluster() -> None:
+    """A reachable Slurm cluster with accounting (`sacct`), as `.ci/slurm-single-node.sh start` sets up; skipped
+    with the reason (no sbatch, no controller answering, no accounting) elsewhere."""
+    problem = slurm_problem()
+    if problem is None:
+        return
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        pytest.fail(f"a Slurm cluster is required in CI: {problem}")
+    pytest.skip(f"{problem}; `bash .ci/slurm-single-node.sh start` starts a single-node cluster")
