@@ -1,4 +1,5 @@
-"""Measured step times (`orchestrate models bench`) in the store, and the closest one to a training's shape.
+"""Measured step times (`orchestrate models bench`) in the store (table `step_timings`, revision 0005), and the
+closest one to a training's shape.
 
 One row per (model, model arguments, device name, batch, crop, precision): a later measurement of the same shape
 replaces the earlier one. A dry run reads them (never writes) to turn a plan's iterations into hours.
@@ -10,37 +11,11 @@ import math
 import time
 from dataclasses import dataclass
 
-from sqlalchemy import Float, Integer, String, UniqueConstraint, inspect, select
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy import select
 
 from orchestrator.store import Store
 from orchestrator.store.engine import retrying
-
-TABLE = "step_timings"
-
-
-class TimingBase(DeclarativeBase):
-    """Its own metadata: opening a store (which creates the store schema's missing tables) never creates this
-    table; the first `record` does. So a dry run, which only reads, leaves a store exactly as it found it."""
-
-
-class StepTiming(TimingBase):
-    __tablename__ = TABLE
-    __table_args__ = (UniqueConstraint("model", "model_args", "device_name", "batch", "crop_h", "crop_w", "precision",
-                                       name="uq_step_timing"),)
-    id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    model: Mapped[str] = mapped_column(String(300))
-    model_args: Mapped[str] = mapped_column(String(2000))      # canonical JSON ("{}": the defaults)
-    device: Mapped[str] = mapped_column(String(32))            # cpu | cuda
-    device_name: Mapped[str] = mapped_column(String(300))
-    batch: Mapped[int] = mapped_column(Integer)
-    crop_h: Mapped[int] = mapped_column(Integer)
-    crop_w: Mapped[int] = mapped_column(Integer)
-    precision: Mapped[str] = mapped_column(String(8))
-    steps: Mapped[int] = mapped_column(Integer)
-    train_step_s: Mapped[float | None] = mapped_column(Float, nullable=True)
-    eval_s: Mapped[float | None] = mapped_column(Float, nullable=True)
-    measured_at: Mapped[float] = mapped_column(Float)
+from orchestrator.store.schema import StepTiming
 
 
 @dataclass(frozen=True)
@@ -80,14 +55,9 @@ def _args_text(args: dict | None) -> str:
     return json.dumps(dict(args or {}), sort_keys=True, separators=(",", ":"), default=str)
 
 
-def _has_table(store: Store) -> bool:
-    return TABLE in set(inspect(store.engine).get_table_names())
-
-
 @retrying
 def record(store: Store, m: dict) -> None:
     """Store one `stereo.timing.measure_step` result, replacing an earlier one of the same shape."""
-    StepTiming.__table__.create(store.engine, checkfirst=True)
     key = dict(model=m["model"], model_args=_args_text(m.get("model_args")), device_name=m["device_name"],
                batch=int(m["batch"]), crop_h=int(m["crop"][0]), crop_w=int(m["crop"][1]), precision=m["precision"])
     with store.session() as s:
@@ -101,9 +71,7 @@ def record(store: Store, m: dict) -> None:
 
 @retrying
 def timings(store: Store, model: str | None = None) -> list[Timing]:
-    """Stored measurements (of `model`), newest first; none when nothing was ever measured in this store."""
-    if not _has_table(store):
-        return []
+    """Stored measurements (of `model`), newest first."""
     with store.session() as s:
         q = select(StepTiming).order_by(StepTiming.measured_at.desc())
         if model is not None:

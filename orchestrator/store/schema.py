@@ -162,4 +162,25 @@ class ImportedResult(Base):
     source: Mapped[str] = mapped_column(Text)
 
 
+class StepTiming(Base):
+    """A measured training-step and evaluation time (`orchestrate models bench`; read by dry runs through
+    `orchestrator.running.timings`): one row per model, arguments, device name, batch, crop and precision."""
+    __tablename__ = "step_timings"
+    __table_args__ = (UniqueConstraint("model", "model_args", "device_name", "batch", "crop_h", "crop_w", "precision",
+                                       name="uq_step_timing"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    model: Mapped[str] = mapped_column(String(300))
+    model_args: Mapped[str] = mapped_column(String(2000))      # canonical JSON ("{}": the defaults)
+    device: Mapped[str] = mapped_column(String(32))            # cpu | cuda
+    device_name: Mapped[str] = mapped_column(String(300))
+    batch: Mapped[int] = mapped_column(Integer)
+    crop_h: Mapped[int] = mapped_column(Integer)
+    crop_w: Mapped[int] = mapped_column(Integer)
+    precision: Mapped[str] = mapped_column(String(8))
+    steps: Mapped[int] = mapped_column(Integer)
+    train_step_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    eval_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    measured_at: Mapped[float] = mapped_column(Float)
+
+
 Index("ix_nodes_state_lease", Node.state, Node.lease_expires)
