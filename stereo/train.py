@@ -76,6 +76,7 @@ class TrainConfig:
     augment: dict[str, Any] = field(default_factory=dict)  # keyword arguments of build_train_transform
     seed: int = 0
     init: str | None = None                    # checkpoint to start from (e.g. the SceneFlow model)
+    init_strict: bool = True                   # False: load what fits of `init` (another head), print the rest
     amp: str | None = None                     # None | "bf16" | "fp16" (CUDA only; fp16 uses a GradScaler)
     channels_last: bool = True                 # CUDA only, 4-D inputs
     compile: bool = False                      # torch.compile the model
@@ -390,7 +391,8 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
 
     model = _build_model(config)
     if ckpt is None and config.init:
-        load_into(model, config.init, config.model, role="init checkpoint")  # any layout; builds nothing it names
+        load_into(model, config.init, config.model, role="init checkpoint",   # any layout; builds nothing it names
+                  strict=config.init_strict)
     elif ckpt is None and getattr(model, "random_init_warning", None) and info.rank == 0:
         warnings.warn(model.random_init_warning, RandomStartWarning, stacklevel=2)  # e.g. NMRF without ImageNet
     if ckpt is not None:

@@ -51,6 +51,10 @@ def register(subparsers) -> None:
                      help="model arguments as a JSON object (default: the model's defaults, or the ones our own "
                           "checkpoints record)")
     imp.add_argument("--out", required=True, metavar="DST", help="where to write the checkpoint in our format")
+    imp.add_argument("--partial", action="store_true",
+                     help="load only the tensors that fit by name and shape (a checkpoint with another head), "
+                          "print what did not load; the rest keeps the model's initialisation (seed 0). DST then "
+                          "loads strictly, e.g. as pretrain.checkpoint")
     imp.add_argument("--force", action="store_true", help="replace DST if it exists")
     imp.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     bench = actions.add_parser(
@@ -149,6 +153,8 @@ def run_list(args) -> int:
 
 
 def run_import(args) -> int:
+    import torch
+
     from stereo.datasets.base import file_sha256
     from stereo.models import load_model, save_checkpoint
 
@@ -157,8 +163,12 @@ def run_import(args) -> int:
         raise ModelError(f"{dst} exists: choose another --out or give --force")
     if dst.resolve() == src.resolve():
         raise ModelError(f"--out {dst} is the source file itself")
-    model = load_model(src, model_name=args.model, model_args=None if args.model_args is None else parse_model_args(args.model_args))
-    provenance = {"source": str(src.resolve()), "sha256": file_sha256(src), "layout": model.checkpoint_layout}
+    model_args = None if args.model_args is None else parse_model_args(args.model_args)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)      # what a partial load leaves is the model's initialisation, the same every time
+        model = load_model(src, model_name=args.model, model_args=model_args, strict=not args.partial)
+    provenance = {"source": str(src.resolve()), "sha256": file_sha256(src), "layout": model.checkpoint_layout,
+                  **({"partial": True} if args.partial else {})}
     save_checkpoint(dst, model, provenance=provenance)
     summary = {"out": str(dst), "model": model.model_name, "model_args": model.model_args,
                "parameters": parameter_count(model), "provenance": provenance}

@@ -28,6 +28,9 @@ def register(subparsers) -> None:
                    help="configured dataset names, concatenated (or give --format/--root for one dataset)")
     add_dataset_arguments(p, allow_name=False)
     p.add_argument("--init", default=None, metavar="CKPT", help="checkpoint to start from (e.g. the SceneFlow model)")
+    p.add_argument("--partial", action="store_true",
+                   help="with --init: load only the tensors that fit by name and shape (fine-tuning from a "
+                        "checkpoint with another head) and print the missing and unexpected keys; default strict")
     p.add_argument("--iters", type=int, required=True, help="training iterations")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (checkpoints, log.jsonl)")
     p.add_argument("--batch-size", type=int, default=16, help="global batch size (split over DDP ranks)")
@@ -105,11 +108,13 @@ def run(args) -> int:
 
     config = TrainConfig(model=args.model, model_args=parse_model_args(args.model_args), iters=args.iters,
                          batch_size=args.batch_size, crop=parse_crop(args.crop), lr=args.lr, seed=args.seed,
-                         init=args.init, amp=args.amp, checkpoint_every=args.checkpoint_every,
+                         init=args.init, init_strict=not args.partial, amp=args.amp, checkpoint_every=args.checkpoint_every,
                          clip_mode=args.clip, **_clip_threshold(args),
                          workers=args.workers, log_every=args.log_every, tensorboard=args.tensorboard,
                          mlflow={"uri": args.mlflow} if args.mlflow else None,
                          compile=args.compile)
+    if args.partial and not args.init:
+        raise StereoError("--partial needs --init CKPT (it loads part of that checkpoint)")
     config.validate()
     _check_model(config)
     dataset = training_dataset(args)

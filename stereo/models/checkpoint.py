@@ -17,6 +17,7 @@ import-path model is never resolved.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -77,16 +78,60 @@ def save_checkpoint(path, model: nn.Module, model_name: str | None = None, model
                              path)
 
 
+EXPECTED = "expected a PyTorch checkpoint written by torch.save (a zip archive, or the older pickle format)"
+TEXT_PREVIEW = 40
+
+
+def sniff_file(path: Path) -> tuple[str, str]:
+    """(kind, what was found) from a file's first bytes, without unpickling anything: kind is "empty", "zip",
+    "pickle", "text" or "binary"."""
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+    if not head:
+        return "empty", "an empty file (0 bytes)"
+    if head.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+        return "zip", "a zip archive"
+    if head[0] == 0x80 and len(head) > 1 and 2 <= head[1] <= 5:
+        return "pickle", "a pickle"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError as exc:       # a multi-byte character cut at byte 512 is still text
+        text = head[:exc.start].decode("utf-8") if exc.start >= len(head) - 3 else None
+    if text is not None and all(c.isprintable() or c in "\t\r\n" for c in text):
+        first = text.strip().splitlines()[0] if text.strip() else ""
+        shown = first[:TEXT_PREVIEW] + ("…" if len(first) > TEXT_PREVIEW else "")
+        return "text", f"text ({shown!r})" if shown else "text (blank)"
+    return "binary", f"binary data beginning {head[:8].hex(' ')}"
+
+
+def _load_failure(kind: str, found: str, exc: Exception) -> str:
+    """Why torch could not load a zip or pickle, in our words: never torch's advice on unsafe loading."""
+    text = str(exc)
+    if "Unsupported global" in text or "Unsupported operand" in text:
+        name = text.split("GLOBAL ", 1)[1].split()[0] if "GLOBAL " in text else "a Python object"
+        return (f"not weights only): found {found} that names the Python object {name}, which is never loaded "
+                f"(a checkpoint is data: tensors, numbers, strings, containers)")
+    if isinstance(exc, EOFError) or "central directory" in text or "failed reading" in text:
+        return f"truncated, corrupt): found {found} that ends early or is damaged"
+    return f"truncated, corrupt): found {found} that torch cannot read ({type(exc).__name__})"
+
+
 def read_file(path, map_location: str | torch.device = "cpu") -> Any:
-    """`torch.load(weights_only=True)` of any checkpoint; a missing, truncated or corrupt file → ModelError."""
+    """`torch.load(weights_only=True)` of any checkpoint. A missing file, or one that is not a checkpoint
+    (empty, text, neither zip nor pickle, truncated, holding code objects) → one-line ModelError: the file, what
+    was found, what is expected."""
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"checkpoint {path} does not exist")
+    kind, found = sniff_file(path)
+    if kind in ("empty", "text", "binary"):
+        problem = "empty" if kind == "empty" else "not a zip/pickle"
+        raise ModelError(f"checkpoint {path} cannot be read as weights ({problem}): found {found}; {EXPECTED}")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for truncated / foreign / code-carrying files
-        raise ModelError(f"checkpoint {path} cannot be read as weights (truncated, corrupt, or not a weights-only "
-                         f"PyTorch file): {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
+        raise ModelError(f"checkpoint {path} cannot be read as weights ({_load_failure(kind, found, exc)}; "
+                         f"{EXPECTED}") from None
 
 
 def _is_state_dict(obj: Any) -> bool:
@@ -128,23 +173,55 @@ def _few(items: list[str]) -> str:
 
 def strict_mismatch(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> str | None:
     """What keeps `state` from loading strictly into a model whose state dict is `own` (None when it fits)."""
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    shapes = [f"{k} {tuple(state[k].shape)} vs model {tuple(v.shape)}" for k, v in own.items()
-              if k in state and tuple(state[k].shape) != tuple(v.shape)]
-    parts = [f"{len(missing)} missing keys ({_few(missing)})" if missing else "",
-             f"{len(unexpected)} unexpected keys ({_few(unexpected)})" if unexpected else "",
-             f"{len(shapes)} shape mismatches ({_few(shapes)})" if shapes else ""]
+    _, report = partial_state(own, state)
+    parts = [f"{len(report['missing'])} missing keys ({_few(report['missing'])})" if report["missing"] else "",
+             f"{len(report['unexpected'])} unexpected keys ({_few(report['unexpected'])})" if report["unexpected"] else "",
+             f"{len(report['shape'])} shape mismatches ({_few(report['shape'])})" if report["shape"] else ""]
     return "; ".join(p for p in parts if p) or None
 
 
-def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint") -> nn.Module:
-    """Load a state dict strictly; missing/unexpected keys or shape mismatches become one clear ModelError."""
-    problem = strict_mismatch(model.state_dict(), state)
-    if problem:
-        raise ModelError(f"{source} does not match model {getattr(model, 'model_name', type(model).__name__)!r}: "
-                         + problem)
-    model.load_state_dict(state, strict=True)
+def partial_state(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor]
+                  ) -> tuple[dict[str, torch.Tensor], dict[str, list[str]]]:
+    """The entries of `state` that fit `own` by name and shape, and what does not fit: {"missing": keys of the
+    model the file lacks, "unexpected": keys of the file the model lacks, "shape": "key (file) vs model (shape)"}."""
+    fits = {k: v for k, v in state.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
+    report = {"missing": [k for k in own if k not in state],
+              "unexpected": [k for k in state if k not in own],
+              "shape": [f"{k} {tuple(state[k].shape)} vs model {tuple(v.shape)}" for k, v in own.items()
+                        if k in state and k not in fits]}
+    return fits, report
+
+
+def partial_summary(loaded: int, total: int, report: dict[str, list[str]]) -> str:
+    """One line: how many tensors a partial load set, and the keys it left (first five of each kind)."""
+    parts = [f"{len(report['missing'])} missing ({_few(report['missing'])})" if report["missing"] else "",
+             f"{len(report['unexpected'])} unexpected ({_few(report['unexpected'])})" if report["unexpected"] else "",
+             f"{len(report['shape'])} of another shape ({_few(report['shape'])})" if report["shape"] else ""]
+    return f"{loaded} of {total} tensors loaded; " + ("; ".join(p for p in parts if p) or "nothing left out")
+
+
+def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: str = "checkpoint",
+                 strict: bool = True) -> nn.Module:
+    """Load a state dict strictly; missing/unexpected keys or shape mismatches become one clear ModelError.
+
+    `strict=False` (fine-tuning from a checkpoint with another head) loads every entry that fits by name and
+    shape, leaves the rest of the model as it is and prints one line to stderr naming what did not load; a file
+    of which nothing fits is still refused.
+    """
+    own = model.state_dict()
+    if strict:
+        problem = strict_mismatch(own, state)
+        if problem:
+            raise ModelError(f"{source} does not match model "
+                             f"{getattr(model, 'model_name', type(model).__name__)!r}: " + problem)
+        model.load_state_dict(state, strict=True)
+        return model
+    fits, report = partial_state(own, state)
+    if not fits:
+        raise ModelError(f"{source}: no tensor fits model {getattr(model, 'model_name', type(model).__name__)!r} "
+                         f"by name and shape, not even partially: {strict_mismatch(own, state)}")
+    model.load_state_dict(fits, strict=False)
+    print(f"{source}: partial load: {partial_summary(len(fits), len(own), report)}", file=sys.stderr)
     return model
 
 
@@ -171,25 +248,27 @@ def recorded_model(path) -> str | None:
 
 
 def load_into(model: nn.Module, path, model_name: str, map_location: str | torch.device = "cpu",
-              role: str = "checkpoint") -> str:
-    """Load the weights of `path` (any layout) strictly into `model`, built by the caller as `model_name`;
-    returns the layout found. `role` names the file in messages (e.g. "init checkpoint")."""
+              role: str = "checkpoint", strict: bool = True) -> str:
+    """Load the weights of `path` (any layout) into `model`, built by the caller as `model_name`; returns the
+    layout found. `role` names the file in messages (e.g. "init checkpoint"). Strict unless `strict=False`
+    (`load_weights`: a partial load, for fine-tuning from a checkpoint with another head)."""
     from stereo.models import canonical_name
 
     layout, state, recorded = detect_layout(read_file(path, map_location), path)
     check_recorded_model(path, recorded, getattr(model, "model_name", None) or canonical_name(model_name)[0])
-    load_weights(model, state, source=f"{role} {path} ({layout} layout)")
+    load_weights(model, state, source=f"{role} {path} ({layout} layout)", strict=strict)
     return layout
 
 
 def load_model(path, model_name: str | None = None, model_args: dict | None = None,
-               map_location: str | torch.device = "cpu") -> nn.Module:
+               map_location: str | torch.device = "cpu", strict: bool = True) -> nn.Module:
     """The configured model with the weights of `path`, in eval mode.
 
     `model_name` is the configuration's (or `--model`'s) model. Without it only our own checkpoints of a built-in
     (registered) model are loaded by their recorded name; a recorded import path is refused, never imported.
     `model_args` default to the ones recorded in our own checkpoints ({} for foreign files), less
-    `INIT_ONLY_ARGS`. The layout found is left in `model.checkpoint_layout`.
+    `INIT_ONLY_ARGS`. The layout found is left in `model.checkpoint_layout`. `strict=False`: a partial load
+    (`load_weights`), the parts the file lacks keep the new model's initialisation.
     """
     from stereo.models import canonical_name, create_model, is_import_path
 
@@ -210,6 +289,6 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
     model_name, model_args = canonical_name(model_name, model_args)   # the `target` spelling → its import path
     check_recorded_model(path, recorded, model_name)
     model = create_model(model_name, **model_args)
-    load_weights(model, state, source=f"checkpoint {path} ({layout} layout)")
+    load_weights(model, state, source=f"checkpoint {path} ({layout} layout)", strict=strict)
     model.checkpoint_layout = layout
     return model.eval()
