@@ -159,3 +159,15 @@ def test_each_released_store_upgrades_in_place(fixture, tmp_path):
     with sqlite3.connect(path) as con:
         assert {t: con.execute(f"SELECT count(*) FROM {t}").fetchone()[0] for t in counts} == counts
 
+
+
+def test_every_earlier_schema_has_a_fixture_store():
+    """One store per released schema: revisions 0001, 0002 and 0003 (see tests/fixtures/stores/README.md)."""
+    versions_made = {}
+    for fixture in FIXTURE_STORES:
+        with sqlite3.connect(fixture) as con:
+            tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            version = int(con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
+        versions_made[fixture.stem] = versions._legacy_revision(version, tables)
+        assert fixture.stat().st_size < 1 << 20
+    assert sorted(versions_made.values()) == ["0001", "0002", "0003"]
