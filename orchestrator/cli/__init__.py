@@ -188,15 +188,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    from orchestrator.store import StoreUnavailable
     try:
         code = args.func(args)
-    except StoreUnavailable as exc:  # not the user's input: the work done so far is stored; run again later
-        print(f"orchestrate: error: {exc}", file=sys.stderr)
-        return 1
     except StereoError as exc:
         print(f"orchestrate: error: {exc}", file=sys.stderr)
-        return 2
+        # an unreachable store is not the user's input: the work done so far is stored; run again later (the
+        # store's module is looked up, not imported: a command that never opened a store pays nothing for it)
+        engine = sys.modules.get("orchestrator.store.engine")
+        return 1 if engine is not None and isinstance(exc, engine.StoreUnavailable) else 2
     except KeyboardInterrupt:
         print("orchestrate: interrupted", file=sys.stderr)
         return 130

@@ -126,17 +126,10 @@ def parameter_count(model) -> int:
 
 
 def model_rows() -> list[dict]:
-    """One row per registered model, each built with its default arguments to count its parameters."""
-    from stereo.models import create_model, list_models
-    from stereo.models.checkpoint import LAYOUTS
-
-    rows = []
-    for name, description in list_models().items():
-        model = create_model(name)
-        count = parameter_count(model)
-        rows.append({"name": name, "parameters": count, "description": description,
-                     "layouts": list(LAYOUTS) if count else []})
-    return rows
+    """One row per registered model (name, parameters with default arguments, description, layouts), from the
+    catalog cache (`stereo.model_catalog`): no model is built unless a model's source changed."""
+    from stereo.model_catalog import model_catalog
+    return model_catalog()
 
 
 def run_list(args) -> int:
