@@ -1,8 +1,9 @@
-"""`orchestrate config show | check`: the resolved configuration with every node's key, and a full validation
-that starts nothing."""
+"""`orchestrate config show | check | schema`: the resolved configuration with every node's key, a full
+validation that starts nothing, and the JSON Schema of experiments.yaml for editors."""
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import yaml
 
@@ -11,7 +12,7 @@ from orchestrator.cli.common import emit_json
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "config", help="print the resolved configuration with node keys, or validate it",
+        "config", help="print the resolved configuration with node keys, validate it, or write its JSON Schema",
         description="The configuration the global options name (--config, --results, --set ...), as the "
                     "commands see it.")
     actions = parser.add_subparsers(dest="config_action", metavar="ACTION", required=True)
@@ -27,11 +28,34 @@ def register(subparsers) -> None:
                     "every dataset root and file list, the model and training options, the protocol. "
                     "Exit 0 when all is valid, 2 with the key or file at fault otherwise.")
     check.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    schema = actions.add_parser(
+        "schema", help="write the JSON Schema of experiments.yaml (for editors: completion, typos flagged)",
+        description="The JSON Schema (draft 2020-12) of an experiment configuration, made from the tables the "
+                    "validator uses and the installed models, dataset formats and protocols. Editors with the "
+                    "YAML language server (VS Code's YAML extension, ...) use it for a file whose first line is "
+                    "`# yaml-language-server: $schema=PATH` (PATH relative to that file), as experiments.yaml "
+                    "does. Needs no configuration.")
+    schema.add_argument("--out", metavar="FILE", help="write it to FILE (default: stdout)")
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
-    return {"show": run_show, "check": run_check}[args.config_action](args)
+    return {"show": run_show, "check": run_check, "schema": run_schema}[args.config_action](args)
+
+
+def run_schema(args) -> int:
+    from orchestrator.config.schema import schema_text, write_schema
+    from stereo.errors import StereoError
+    if not args.out:
+        sys.stdout.write(schema_text())
+        return 0
+    out = Path(args.out)
+    try:
+        written = write_schema(out)
+    except OSError as exc:
+        raise StereoError(f"cannot write the schema to {out}: {exc.strerror or exc}") from None
+    print(f"{out}: {'written' if written else 'up to date'}", file=sys.stderr)
+    return 0
 
 
 def _configured(args):

@@ -6,21 +6,60 @@ import dataclasses
 from typing import Any
 
 from orchestrator.config.errors import fmt_path
+from orchestrator.config.keys import Key, Section
 from orchestrator.config.model import BENCHMARKS, FINGERPRINT_MODES, METRICS, DatasetConfig, PretrainConfig
 from orchestrator.config.reader import Reader
 from stereo.errors import StereoError
 
-OPTION_KEYS = {"pass": "pass_", "pass_": "pass_", "resolution": "resolution", "split": "split", "subset": "subset",
-               "decoder": "decoder", "scale": "scale", "params": "params"}
+def _formats() -> dict:
+    from stereo.datasets import list_formats
+    return list_formats()
 
-DATASET_KEYS = ("name", "label", "format", "root", "options", "metadata", "benchmark", "metric", "synth",
-                "fingerprint", "all_pixels")
+
+def _synth_keys() -> dict:
+    from stereo.pseudo.synth import SYNTH_KEYS
+    return {"propertyNames": {"enum": list(SYNTH_KEYS)}}
+
+
+OPTIONS = Section("How the dataset is read (stereo.datasets.DatasetOptions).", {
+    "pass": Key("SceneFlow-style render pass", "string", enum=("clean", "final")),
+    "pass_": Key("the same as pass", "string", enum=("clean", "final")),
+    "resolution": Key("Middlebury resolution: quarter, half or full", "string", enum=("Q", "H", "F")),
+    "split": Key("a file listing the samples to use (relative to this file)", "string"),
+    "subset": Key("accept an incomplete copy of a benchmark (e.g. the sample data)", "boolean"),
+    "decoder": Key("how disparity files are read (list format: pfm, png16, ...)", "string"),
+    "scale": Key("disparity scale factor", "number", schema={"exclusiveMinimum": 0}),
+    "params": Key("format-specific parameters", "object"),
+})
+#: option key as written -> DatasetOptions field
+OPTION_KEYS = {key: ("pass_" if key == "pass" else key) for key in OPTIONS.keys}
+
+DATASET = Section("A dataset: where it is, how to read it, how it is named in tables.", {
+    "name": Key("the dataset's name, unique across pretrain, train and benchmarks (`--set train.NAME.root=...`)",
+                "string", required=True),
+    "label": Key("short name in tables and node names (default: name)", "string", nullable=True),
+    "format": Key("the dataset format (`orchestrate datasets list`)", "string", required=True, enum=_formats),
+    "root": Key("the dataset's folder or list file; relative to this file (not needed with synth)", "string"),
+    "options": Key("how the dataset is read", section=OPTIONS, nullable=True),
+    "metadata": Key("descriptive columns for the report's datasets table", "object", nullable=True),
+    "synth": Key("a pseudo-stereo source made from monocular images by a plan node (arguments of "
+                 "stereo.pseudo.synthesize; folders relative to this file)", "object", nullable=True,
+                 schema=_synth_keys),
+    "fingerprint": Key("how the file list is fingerprinted: stat (path, size, mtime) or content (every file's "
+                       "bytes, for file systems that do not keep mtimes)", "string", nullable=True,
+                       enum=FINGERPRINT_MODES),
+}, rules=({"anyOf": [{"required": ["root"]}, {"required": ["synth"]}]},), name="dataset")
+
+BENCHMARK = DATASET.plus({
+    "benchmark": Key("which benchmark this dataset is", "string", required=True, enum=BENCHMARKS),
+    "metric": Key("the error ranked on (default: the protocol's headline metric)", "string", nullable=True,
+                  enum=METRICS),
+    "all_pixels": Key("score every ground-truth pixel where the non-occlusion masks are missing", "boolean"),
+}, doc="A benchmark dataset, evaluated zero-shot.", name="benchmark")
 
 
 def parse_dataset(r: Reader, value, path, *, benchmark: bool) -> DatasetConfig:
-    allowed = DATASET_KEYS if benchmark else tuple(k for k in DATASET_KEYS
-                                                   if k not in ("benchmark", "metric", "all_pixels"))
-    v = r.mapping(value, path, allowed, required=("name", "format") + (("benchmark",) if benchmark else ()))
+    v = r.section(value, path, BENCHMARK if benchmark else DATASET)
     name = r.string(v["name"], path + ("name",))
     label = r.string(v.get("label") or name, path + ("label",))
     fmt = r.string(v["format"], path + ("format",))
@@ -37,7 +76,7 @@ def parse_dataset(r: Reader, value, path, *, benchmark: bool) -> DatasetConfig:
         root = None
     else:
         root = r.path(v["root"], path + ("root",))
-    opts_in = r.mapping(v.get("options"), path + ("options",), allowed=OPTION_KEYS)
+    opts_in = r.section(v.get("options"), path + ("options",), OPTIONS)
     options: dict[str, Any] = {}
     for key, val in opts_in.items():
         p = path + ("options", key)

@@ -1,14 +1,50 @@
 """The runtime sections (never part of a node's key): `executor` (with its `slurm` options) and `tracking`."""
 from __future__ import annotations
 
+from orchestrator.config.keys import Key, Section
 from orchestrator.config.model import ExecutorConfig, TrackingConfig
 from orchestrator.config.reader import Reader
 from stereo.errors import StereoError
 
 
+def _slurm_keys() -> dict:
+    from orchestrator.running.executors.slurm import SLURM_OPTIONS
+    return {"properties": {k: {"description": doc} for k, doc in SLURM_OPTIONS.items()},
+            "additionalProperties": False}
+
+
+EXECUTOR = Section("Where nodes run (runtime only: never part of a node's key).", {
+    "kind": Key("local process slots, or Slurm through submitit (--executor overrides)", "string",
+                enum=("local", "slurm")),
+    "gpus": Key("GPUs per run (0: CPU)", "integer", schema={"minimum": 0}),
+    "slots": Key("concurrent CPU runs", "integer", nullable=True, schema={"minimum": 1}),
+    "threads": Key("torch threads per run", "integer", nullable=True, schema={"minimum": 1}),
+    "lease_seconds": Key("how long a claim on a node lives without a heartbeat", "number",
+                         schema={"exclusiveMinimum": 0}),
+    "heartbeat_seconds": Key("seconds between heartbeats (below lease_seconds; default a quarter of it)",
+                             "number", nullable=True, schema={"exclusiveMinimum": 0}),
+    "max_attempts": Key("how often a node whose job vanished is started in all (each time from its last "
+                        "checkpoint)", "integer", schema={"minimum": 1}),
+    "slurm": Key("options of the Slurm executor (checked whatever the kind)", "object", nullable=True,
+                 schema=_slurm_keys),
+})
+
+MLFLOW = Section("An MLflow run per node.", {
+    "uri": Key("tracking URI: http://HOST:5000, or sqlite:///FILE (relative to this file)", "string",
+               required=True),
+    "experiment": Key("the MLflow experiment (default: this configuration's experiment)", "string",
+                      nullable=True),
+})
+
+TRACKING = Section("Where trainings report besides their log.jsonl (runtime only).", {
+    "tensorboard": Key("write TensorBoard events (default: when the tensorboard package is installed)",
+                       "boolean", nullable=True),
+    "mlflow": Key("an MLflow run per node", section=MLFLOW, nullable=True),
+})
+
+
 def parse_executor(r: Reader, value, path) -> ExecutorConfig:
-    v = r.mapping(value, path, ("kind", "gpus", "slots", "threads", "lease_seconds", "heartbeat_seconds",
-                                "max_attempts", "slurm"))
+    v = r.section(value, path, EXECUTOR)
     kind = r.string(v.get("kind", "local"), path + ("kind",))
     if kind not in ("local", "slurm"):
         r.fail(path + ("kind",), f"unknown executor {kind!r}; known: local, slurm")
@@ -43,13 +79,13 @@ def slurm_options(r: Reader, value, path) -> dict:
 
 
 def parse_tracking(r: Reader, value, path) -> TrackingConfig:
-    block = r.mapping(value, path, ("tensorboard", "mlflow"))
+    block = r.section(value, path, TRACKING)
     tensorboard = block.get("tensorboard")
     if tensorboard is not None:
         r.boolean(tensorboard, path + ("tensorboard",))
     mlflow = block.get("mlflow")
     if mlflow is not None:
-        mlflow = r.mapping(mlflow, path + ("mlflow",), ("uri", "experiment"), required=("uri",))
+        mlflow = r.section(mlflow, path + ("mlflow",), MLFLOW)
         mlflow = {k: r.string(v, path + ("mlflow", k)) for k, v in mlflow.items() if v is not None}
         if mlflow["uri"].startswith("sqlite:///") and not mlflow["uri"].startswith("sqlite:////"):
             mlflow["uri"] = "sqlite:///" + str(r.path(mlflow["uri"][len("sqlite:///"):], path + ("mlflow", "uri")))

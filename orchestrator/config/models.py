@@ -1,18 +1,50 @@
 """The `model:` / `models:` sections: registered models with arguments, or external trainers as commands."""
 from __future__ import annotations
 
+from orchestrator.config.keys import Key, Section
 from orchestrator.config.model import ModelConfig
 from orchestrator.config.reader import Reader
 
-MODEL_KEYS = ("name", "args", "target", "train_command", "predict_command", "decoder", "label")
+def _command(doc: str) -> Key:
+    return Key(doc + ": an argument list with {placeholders}, or one string split like a shell (never run by one)",
+               ("array", "string"), nullable=True, items=Key("one argument", ("string", "number")),
+               schema={"minItems": 1, "minLength": 1})
+
+
+def _registered_model() -> dict:
+    """Without `target` or an external command, `name` is a registered model (checked before a run starts)."""
+    from stereo.models import list_models
+    models = list_models()
+    return {"if": {"not": {"anyOf": [{"required": ["target"]}, {"required": ["train_command"]}]}},
+            "then": {"properties": {"name": {"enum": list(models), "enumDescriptions": list(models.values())}}}}
+
+
+MODEL = Section("The model to fine-tune: a registered name with arguments, a factory by import path (target), or "
+                "an external trainer given as commands.", {
+    "name": Key("a registered model (`orchestrate models list`), or any name with target or train_command",
+                "string", required=True),
+    "args": Key("the model's keyword arguments", "object", nullable=True),
+    "target": Key("a user model factory by import path, package.module:callable", "string", nullable=True),
+    "train_command": _command("external trainer ({train_list} {init} {iters} {out})"),
+    "predict_command": _command("external predictor ({images_list} {pred_dir} {checkpoint})"),
+    "decoder": Key("how an external predict_command's outputs are read (default pfm)", "string", nullable=True),
+    "label": Key("short name in tables and node names (default: name); in no key", "string", nullable=True),
+}, rules=({"dependentRequired": {"train_command": ["predict_command"], "predict_command": ["train_command"]}},
+          _registered_model), name="model")
+
+MODEL_ENTRY = MODEL.plus({
+    "pretrain": Key("this model's own SceneFlow checkpoint (instead of the common pretrain)", nullable=True,
+                    section=Section("This model's own initial checkpoint.", {
+                        "checkpoint": Key("a checkpoint file, relative to this file", "string", required=True)})),
+}, doc="One model of the experiment (the first ranks the datasets).", name="model_entry")
 
 
 def parse_model(r: Reader, value, path, *, entry: bool = False) -> ModelConfig:
     """A `model:` block, or (`entry`) one item of `models:`, which may also name its own pretrain checkpoint."""
-    v = r.mapping(value, path, MODEL_KEYS + (("pretrain",) if entry else ()), required=("name",))
+    v = r.section(value, path, MODEL_ENTRY if entry else MODEL)
     checkpoint = None
     if v.get("pretrain") is not None:
-        pre = r.mapping(v["pretrain"], path + ("pretrain",), ("checkpoint",), required=("checkpoint",))
+        pre = r.section(v["pretrain"], path + ("pretrain",), MODEL_ENTRY.keys["pretrain"].section)
         checkpoint = r.path(pre["checkpoint"], path + ("pretrain", "checkpoint"))
     train_cmd = None if v.get("train_command") is None else r.command(v["train_command"], path + ("train_command",))
     pred_cmd = None if v.get("predict_command") is None else r.command(v["predict_command"],

@@ -4,24 +4,70 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from orchestrator.config.datasets import check_unique_names, headline_metrics, parse_dataset
-from orchestrator.config.executor import parse_executor, parse_tracking
-from orchestrator.config.model import EvaluationConfig, ExperimentConfig, PretrainConfig
-from orchestrator.config.models import parse_models
+from orchestrator.config.datasets import BENCHMARK, DATASET, check_unique_names, headline_metrics, parse_dataset
+from orchestrator.config.executor import EXECUTOR, TRACKING, parse_executor, parse_tracking
+from orchestrator.config.keys import Key, Section
+from orchestrator.config.model import BENCHMARKS, EvaluationConfig, ExperimentConfig, PretrainConfig
+from orchestrator.config.models import MODEL, MODEL_ENTRY, parse_models
 from orchestrator.config.reader import Reader
-from orchestrator.config.schedule import parse_schedule
-from orchestrator.config.store_url import parse_store
+from orchestrator.config.schedule import SCHEDULES, parse_schedule
+from orchestrator.config.store_url import STORE, parse_store
 
-TOP_KEYS = ("experiment", "description", "model", "models", "pretrain", "train", "benchmarks", "schedule", "protocol",
-            "seed", "revision", "executor", "evaluation", "store", "results", "tracking")
+def _protocols() -> dict:
+    from stereo.protocols import list_protocols
+    return list_protocols()
+
+
+PRETRAIN = Section("Where the common initial model comes from: trained on a dataset, or a checkpoint file.", {
+    "dataset": Key("the pre-training dataset (SceneFlow)", section=DATASET),
+    "checkpoint": Key("a checkpoint file, relative to this file", "string"),
+    "label": Key("the initial model's name in tables (default SF)", "string"),
+}, rules=({"oneOf": [{"required": ["dataset"]}, {"required": ["checkpoint"]}]},))
+
+EVALUATION = Section("Evaluation settings.", {
+    "save_predictions": Key("keep the predictions of these benchmarks (true: all) for the qualitative figure",
+                            ("boolean", "array"), nullable=True, items=Key("a configured benchmark", "string",
+                                                                            enum=BENCHMARKS)),
+    "at": Key("fractions of its schedule at which a fine-tune or mix is also evaluated (learning curves, "
+              "rank --budget)", "array", nullable=True,
+              items=Key("a fraction in (0, 1]", "number", schema={"exclusiveMinimum": 0, "maximum": 1})),
+})
+
+TOP = Section("An experiment of orchestrate (experiments.yaml): models, datasets, benchmarks, schedules.", {
+    "experiment": Key("the experiment's name (its results in the store are found by it)", "string", required=True),
+    "description": Key("one line about the experiment", "string", nullable=True),
+    "model": Key("the model (or give models: a list)", section=MODEL),
+    "models": Key("several models: the first ranks the datasets, each gets its baseline and mixes", "array",
+                  items=MODEL_ENTRY, schema={"minItems": 1}),
+    "pretrain": Key("the common initial model", section=PRETRAIN, required=True),
+    "train": Key("the training datasets to rank", "array", required=True, items=DATASET,
+                 schema={"minItems": 1}),
+    "benchmarks": Key("the zero-shot benchmarks, each at most once", "array", required=True, items=BENCHMARK,
+                      schema={"minItems": 1}),
+    "schedule": Key("training schedules per node kind", section=SCHEDULES, required=True),
+    "protocol": Key("the evaluation protocol (masks, padding, headline metrics)", "string", enum=_protocols),
+    "seed": Key("the seed of every run", "integer", schema={"minimum": 0}),
+    "revision": Key("change to recompute everything on purpose (every node's key includes it)",
+                    ("integer", "string")),
+    "executor": Key("where nodes run", section=EXECUTOR, nullable=True),
+    "evaluation": Key("evaluation settings", section=EVALUATION, nullable=True),
+    "store": Key("the result store: a URL, or {url | url_file, retry_seconds} (default: "
+                 "RESULTS/experiments.db; $STEREO_STORE_URL and --store override)", "string", section=STORE,
+                 nullable=True),
+    "results": Key("the results folder (store, run folders, reports), relative to this file", "string",
+                   nullable=True),
+    "tracking": Key("TensorBoard / MLflow reporting", section=TRACKING, nullable=True),
+}, rules=({"oneOf": [{"required": ["model"]}, {"required": ["models"]}]},
+          {"if": {"properties": {"pretrain": {"required": ["dataset"]}}, "required": ["pretrain"]},
+           "then": {"properties": {"schedule": {"required": ["pretrain"]}}}}))
 
 
 def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir: Path | None = None,
                  path: Path | None = None) -> ExperimentConfig:
     """Validate loaded YAML data into an ExperimentConfig (locations from `lines` when known)."""
     r = Reader(source, lines or {}, base_dir or Path.cwd())
-    top = r.mapping(data, (), TOP_KEYS, required=("experiment", "pretrain", "train", "benchmarks", "schedule"))
-    pre = r.mapping(top["pretrain"], ("pretrain",), ("dataset", "checkpoint", "label"))
+    top = r.section(data, (), TOP)
+    pre = r.section(top["pretrain"], ("pretrain",), PRETRAIN)
     models = parse_models(r, top, pretrain_checkpoint=pre.get("checkpoint") is not None)
     if (pre.get("dataset") is None) == (pre.get("checkpoint") is None):
         r.fail(("pretrain",), "give exactly one of pretrain.dataset (train it) or pretrain.checkpoint (a file)")
@@ -42,10 +88,10 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
     bench_ids = [b.benchmark for b in benchmarks]
     if len(set(bench_ids)) != len(bench_ids):
         r.fail(("benchmarks",), f"a benchmark is listed twice: {bench_ids}")
-    sched_in = r.mapping(top["schedule"], ("schedule",), ("pretrain", "finetune", "mix"),
-                         required=("finetune", "mix") + (("pretrain",) if pretrain.dataset else ()))
+    sched_in = r.mapping(top["schedule"], ("schedule",), SCHEDULES.allowed,
+                         required=SCHEDULES.required + (("pretrain",) if pretrain.dataset else ()))
     schedules = {k: parse_schedule(r, v, ("schedule", k), k) for k, v in sched_in.items() if v is not None}
-    ev = r.mapping(top.get("evaluation"), ("evaluation",), ("save_predictions", "at"))
+    ev = r.section(top.get("evaluation"), ("evaluation",), EVALUATION)
     at = ev.get("at") or []
     if not (isinstance(at, list) and all(isinstance(f, (int, float)) and not isinstance(f, bool) and 0 < f <= 1
                                          for f in at)):

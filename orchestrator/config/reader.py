@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Iterable
 
 from orchestrator.config.errors import ConfigError, fmt_path, line_of
+from orchestrator.config.keys import Section
 
 
 class Reader:
@@ -33,6 +34,10 @@ class Reader:
             if value.get(key) is None:
                 self.fail(path + (key,) if key in value else path, f"missing value for {key!r}")
         return value
+
+    def section(self, value, path, section: Section) -> dict:
+        """A mapping with the keys the section table allows and requires."""
+        return self.mapping(value, path, section.allowed, section.required)
 
     def typed(self, value, path, types, what: str):
         if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):

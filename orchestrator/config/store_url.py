@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import os
 
+from orchestrator.config.keys import Key, Section
 from orchestrator.config.reader import Reader
 
 STORE_URL_ENV = "STEREO_STORE_URL"
+
+STORE = Section("The result store, with its password kept out of this file.", {
+    "url": Key("SQLAlchemy URL (sqlite:///FILE, postgresql://...)", "string", nullable=True),
+    "url_file": Key("a file holding the URL (relative to this file)", "string", nullable=True),
+    "retry_seconds": Key("how long an unreachable store is retried", "number", schema={"exclusiveMinimum": 0}),
+}, rules=({"not": {"required": ["url", "url_file"]}},))
 
 
 def parse_store(r: Reader, store) -> tuple[str | None, float]:
@@ -17,7 +24,7 @@ def parse_store(r: Reader, store) -> tuple[str | None, float]:
         url = None if store is None else r.string(store, ("store",))
         register_url(url)
         return url, 60.0
-    v = r.mapping(store, ("store",), ("url", "url_file", "retry_seconds"))
+    v = r.section(store, ("store",), STORE)
     if v.get("url") is not None and v.get("url_file") is not None:
         r.fail(("store",), "give store.url or store.url_file, not both")
     url = None if v.get("url") is None else r.string(v["url"], ("store", "url"))
