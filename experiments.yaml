@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=docs/experiments.schema.json
 # The Stereo Anything experiment (Guo et al.): fine-tune one model per labelled training dataset from a common
 # SceneFlow-pretrained model, evaluate each zero-shot on KITTI 2012/2015, Middlebury (MiddEval3 H) and ETH3D,
 # rank the datasets by the mean of the four headline errors, then train the cumulative mixes MIX_1..MIX_11.

@@ -15,6 +15,7 @@ from pathlib import Path
 import yaml
 
 from orchestrator.cli.common import emit_json, progress
+from orchestrator.config import DEMO_CONFIG
 
 BANNER = ("NOTE: the demo trains and evaluates on procedural STAND-INS rendered on this machine, not on the real "
           "datasets: its numbers say nothing about SceneFlow, KITTI, Middlebury or ETH3D.")
@@ -78,6 +79,19 @@ def demo_config(corpus: dict, quick: bool, slots: int) -> dict:
     }
 
 
+def write_demo_config(results: Path, data: dict) -> Path:
+    """RESULTS/demo.yaml (rewritten only when it changes), and beside it the schema its first line names, so that
+    an editor completes and checks the demo's keys too."""
+    from orchestrator.config.schema import SCHEMA_FILE, schema_comment, write_schema
+    write_schema(results / SCHEMA_FILE)
+    path = results / DEMO_CONFIG
+    text = (schema_comment(SCHEMA_FILE) + "# written by `orchestrate demo`: procedural stand-ins, NOT the real "
+            "datasets\n" + yaml.safe_dump(data, sort_keys=False, allow_unicode=True))
+    if not path.is_file() or path.read_text() != text:
+        path.write_text(text)
+    return path
+
+
 def _store_stats(config, store, experiment_id: int, quiet: bool) -> None:
     """Dataset statistics for the report's datasets table (measured columns), when the stats module is there."""
     try:
@@ -134,10 +148,7 @@ def run(args) -> int:
     bar = None if args.quiet else (lambda it=None, total=None, desc="": progress(it, total=total, desc=desc))
     corpus = build_demo_corpus(results / "demo-data", quick=args.quick, progress=bar)
     slots = max(1, min(4, os.cpu_count() or 1))
-    config_path = results / "demo.yaml"
-    text = yaml.safe_dump(demo_config(corpus, args.quick, slots), sort_keys=False, allow_unicode=True)
-    if not config_path.is_file() or config_path.read_text() != text:
-        config_path.write_text("# written by `orchestrate demo`: procedural stand-ins, NOT the real datasets\n" + text)
+    config_path = write_demo_config(results, demo_config(corpus, args.quick, slots))
     ns = argparse.Namespace(**{**vars(args), "config": str(config_path), "results": str(results)})
     config = load_config_from_args(ns)
     store = open_store(config)
