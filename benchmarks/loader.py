@@ -5,12 +5,15 @@
 Per worker (one thread: OpenCV is limited to one thread, as inside a DataLoader worker) it times
   raw:    cv2.imread of the sample's three files (left, right, 16-bit disparity) and nothing else;
   loader: the dataset's `ds[(i, seed)]` with `build_train_transform()` (decode + checks + colour jitter +
-          right-image erasing on the full image + pad/crop 352x640), the item a training DataLoader worker produces.
+          right-image erasing in the released order + pad/crop 352x640), the item a training DataLoader worker
+          produces (`Compose` computes per-pixel work inside the crop window only, see `jitter_erase_crop`).
 Both run back to back in each of R rounds of M items (alternating which goes first), so each round gives a
 ratio measured under the same machine load; the headline is the median of these paired ratios (target
->= 0.8). It also prints the best round's samples/s of each and where the loader's time goes (decode alone,
-augmentation alone). A second phase repeats this with glibc told to keep freed memory (`keep_freed_memory`),
-which removes the page faults of the per-item 0.5-2 MB arrays.
+>= 0.85, and >= 0.90 in the second phase). It also prints the best round's samples/s of each and where the
+loader's time goes (decode alone, augmentation alone). A second phase repeats this with glibc told to keep freed
+memory (`keep_freed_memory`, as the trainer's DataLoader workers do), which removes the page faults of the
+per-item 0.5-2 MB arrays. `--cpu-time` measures each round in process CPU time instead of wall time: on a
+machine shared with other work, waiting for a core then counts in neither column.
 """
 from __future__ import annotations
 
@@ -55,12 +58,15 @@ def write_synthetic_kitti(root: Path, n: int, seed: int = 0) -> Path:
     return root
 
 
+CLOCK = time.perf_counter
+
+
 def time_round(fn, items: list[int]) -> float:
-    """Seconds per item for one pass over `items`."""
-    t0 = time.perf_counter()
+    """Seconds per item for one pass over `items` (wall time, or CPU time with --cpu-time)."""
+    t0 = CLOCK()
     for i in items:
         fn(i)
-    return (time.perf_counter() - t0) / len(items)
+    return (CLOCK() - t0) / len(items)
 
 
 def measure(raw, loader, decode, augment, items: list[int], rounds: int) -> dict:
@@ -75,7 +81,7 @@ def measure(raw, loader, decode, augment, items: list[int], rounds: int) -> dict
     return out
 
 
-def report(title: str, rounds: dict) -> float:
+def report(title: str, rounds: dict, target: float) -> float:
     t = {k: min(v) for k, v in rounds.items()}
     med = {k: float(np.median(v)) for k, v in rounds.items()}
     paired = np.array(rounds["raw"]) / np.array(rounds["loader"])
@@ -89,7 +95,7 @@ def report(title: str, rounds: dict) -> float:
           f"augmentation alone: {t['augment'] * 1e3:.2f} ms [{med['augment'] * 1e3:.2f}]")
     print(f"  loader / raw decode limit: {ratio:.2f}x median of paired rounds (quartiles "
           f"{np.percentile(paired, 25):.2f}-{np.percentile(paired, 75):.2f}; best rounds "
-          f"{t['raw'] / t['loader']:.2f}x); target >= 0.80x: {'OK' if ratio >= 0.8 else 'BELOW TARGET'}")
+          f"{t['raw'] / t['loader']:.2f}x); target >= {target:.2f}x: {'OK' if ratio >= target else 'BELOW TARGET'}")
     return ratio
 
 
@@ -104,7 +110,11 @@ def main(argv=None) -> int:
     parser.add_argument("--iters", type=int, default=10, help="items per round")
     parser.add_argument("--no-malloc-phase", action="store_true",
                         help="skip the second phase (glibc told to keep freed memory, see keep_freed_memory)")
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time rounds in process CPU time (time.process_time) instead of wall time")
     args = parser.parse_args(argv)
+    global CLOCK
+    CLOCK = time.process_time if args.cpu_time else time.perf_counter
 
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmp:
@@ -132,12 +142,12 @@ def main(argv=None) -> int:
         augment = lambda i: transform(sample, np.random.default_rng(next(seeds)))
 
         print(f"KITTI-sized samples ({KITTI_W}x{KITTI_H}), {what}; 1 worker, cv2 threads 1; "
-              f"{args.rounds} rounds x {args.iters} items")
-        report("default allocator", measure(raw, loader, decode, augment, items, args.rounds))
+              f"{args.rounds} rounds x {args.iters} items; {'CPU' if args.cpu_time else 'wall'} time")
+        report("default allocator", measure(raw, loader, decode, augment, items, args.rounds), 0.85)
         if not args.no_malloc_phase:
             if keep_freed_memory():
                 report("glibc keeping freed memory (stereo.memory, as the trainer sets in its DataLoader workers)",
-                       measure(raw, loader, decode, augment, items, args.rounds))
+                       measure(raw, loader, decode, augment, items, args.rounds), 0.90)
             else:
                 print("(not glibc: the allocator phase is skipped)")
     return 0

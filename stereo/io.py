@@ -52,11 +52,29 @@ def _imread(path, flags: int) -> np.ndarray:
     return img
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_RGB_DIRECT = cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION if hasattr(cv2, "IMREAD_COLOR_RGB") else None
+
+
+def _is_png_rgb8(path: Path) -> bool:
+    """Whether the file is a PNG whose header (IHDR) declares 8-bit truecolour without alpha (colour type 2)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(26)
+    except OSError:
+        return False
+    return len(head) == 26 and head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR" and head[24:26] == b"\x08\x02"
+
+
 def read_image(path) -> np.ndarray:
     """H×W×3 uint8 RGB from any 8/16-bit PNG or JPEG (grey, RGBA and palette images converted).
 
-    Decodes unchanged and converts afterwards: measured faster than letting OpenCV convert while decoding.
+    An 8-bit RGB PNG (KITTI, SceneFlow, Middlebury, ETH3D...) is decoded straight into RGB order: the same
+    bytes as decoding it unchanged and swapping the channels, without the second image-sized array. Other
+    images are decoded unchanged and converted afterwards (measured faster than OpenCV converting them).
     """
+    if _RGB_DIRECT is not None and _is_png_rgb8(_existing(path)):
+        return _imread(path, _RGB_DIRECT)
     img = _imread(path, cv2.IMREAD_UNCHANGED)
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)

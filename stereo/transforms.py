@@ -69,14 +69,29 @@ _EYE34 = np.eye(3, 4)
 
 
 class Compose:
-    """Apply transforms in order, all drawing from the one generator (so a seed fixes the whole chain)."""
+    """Apply transforms in order, all drawing from the one generator (so a seed fixes the whole chain).
+
+    A run of `ColorJitter`, `RandomErase` (either may be absent) and then `RandomCrop` is executed by
+    `jitter_erase_crop`: the same draws and the same output bits, computing only the pixels the crop keeps
+    (plus the whole-image statistics the recipe needs).
+    """
 
     def __init__(self, transforms: Sequence[Transform]):
         self.transforms = list(transforms)
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        for t in self.transforms:
-            sample = t(sample, rng)
+        steps, i = self.transforms, 0
+        while i < len(steps):
+            jitter = steps[i] if type(steps[i]) is ColorJitter else None
+            j = i + (jitter is not None)
+            erase = steps[j] if j < len(steps) and type(steps[j]) is RandomErase else None
+            k = j + (erase is not None)
+            if (jitter or erase) and k < len(steps) and type(steps[k]) is RandomCrop:
+                sample = jitter_erase_crop(sample, rng, jitter, erase, steps[k])
+                i = k + 1
+            else:
+                sample = steps[i](sample, rng)
+                i += 1
         return sample
 
     def __repr__(self) -> str:
@@ -251,13 +266,24 @@ def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, r
 _scratch = threading.local()
 
 
+def _scratch_array(tag, shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A scratch array kept per thread under (tag, shape, dtype): fresh arrays of 250 KB and more for every
+    image would each cost page faults (glibc maps allocations that large anew). Its contents are never returned."""
+    cache = getattr(_scratch, "arrays", None)
+    if cache is None:
+        cache = _scratch.arrays = {}
+    key = (tag, shape, np.dtype(dtype).str)
+    arr = cache.get(key)
+    if arr is None:
+        if len(cache) >= 16:  # many image sizes (a mix of datasets): keep the cache bounded
+            cache.clear()
+        arr = cache[key] = np.empty(shape, dtype)
+    return arr
+
+
 def _band_buffers(rows: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Two float32 rows×w×3 scratch bands, kept per thread: fresh 250 KB arrays for every image would each
-    cost page faults (glibc maps allocations that large anew)."""
-    bufs = getattr(_scratch, "bands", None)
-    if bufs is None or bufs[0].shape != (rows, w, 3):
-        bufs = _scratch.bands = (np.empty((rows, w, 3), np.float32), np.empty((rows, w, 3), np.float32))
-    return bufs
+    """Two float32 rows×w×3 scratch bands for `rotate_hue`, kept per thread (see `_scratch_array`)."""
+    return _scratch_array("rgb", (rows, w, 3), np.float32), _scratch_array("hsv", (rows, w, 3), np.float32)
 
 
 class RandomErase:
@@ -301,6 +327,109 @@ class RandomErase:
 
     def __repr__(self) -> str:
         return f"RandomErase(prob={self.prob}, max_boxes={self.max_boxes}, size={self.size})"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# jitter → erase → crop, computing only what the crop keeps
+# ---------------------------------------------------------------------------------------------------------
+
+# Below this many columns a region is left to the unfused chain: OpenCV's vectorised float HSV→RGB (used on
+# rows at least one vector wide) wraps a negative hue differently from its scalar code (used on narrower
+# rows), so rotating the hue of a narrow region would not reproduce the full-width rotation bit for bit.
+MIN_FUSED_WIDTH = 64
+
+
+def jitter_erase_crop(sample: Sample, rng: np.random.Generator, jitter: "ColorJitter | None",
+                      erase: "RandomErase | None", crop: RandomCrop) -> Sample:
+    """`Compose([jitter, erase, crop])` (either of the first two may be None) with the same draws and the same
+    output bits, but per-pixel work only inside the crop window.
+
+    Every random draw is made first, in the chain's order (jitter's, the erase boxes, the crop offset), since
+    none depends on pixel values. Then only what needs the whole image gets it: a contrast step's reference is
+    the mean grey of the full image(s) as they are when the step runs, so the steps before it run on the full
+    image; the erase fill is the mean colour of the full jittered right image, so when a box reaches into the
+    window the right image is jittered in full. Everything else runs on the window alone (about half of a
+    KITTI image for the paper's 352x640 crop). Full-image intermediates live in per-thread scratch arrays.
+    """
+    left, right = sample["left"], sample["right"]
+    h, w = left.shape[:2]
+    ch, cw = crop.size
+    if min(cw, w) < MIN_FUSED_WIDTH and cw < w:
+        for step in (jitter, erase, crop):
+            if step is not None:
+                sample = step(sample, rng)
+        return sample
+
+    # The draws, in the order ColorJitter, RandomErase and RandomCrop make them.
+    params: list[dict | None] = [None, None]
+    pooled = False
+    if jitter is not None:
+        if rng.random() < jitter.asymmetric_prob:
+            params = [jitter.draw(rng), jitter.draw(rng)]
+        else:
+            params = [jitter.draw(rng)] * 2
+            pooled = True
+    boxes = erase.boxes(rng, *right.shape[:2]) if erase is not None else []
+    y, x = _offset(rng, h, ch), _offset(rng, w, cw)
+
+    y0, x0 = max(y, 0), max(x, 0)
+    window = (slice(y0, min(y0 + ch, h)), slice(x0, min(x0 + cw, w)))
+    wy1, wx1 = window[0].stop, window[1].stop
+    erase_in_view = [(max(b0, y0) - y0, max(b1, x0) - x0, min(b2, wy1) - y0, min(b3, wx1) - x0)
+                     for b0, b1, b2, b3 in boxes if b0 < wy1 and b2 > y0 and b1 < wx1 and b3 > x0]
+
+    # How many leading jitter steps each image needs on the full image.
+    images = [left, right]
+    full_steps = [0, 0]
+    if jitter is not None:
+        for i, p in enumerate(params):
+            full_steps[i] = list(p["order"]).index(1)  # the steps before contrast feed its whole-image mean
+        if erase_in_view:
+            full_steps[1] = 4
+    # Each image is, at any time, the input (full), a scratch array (full, ours to overwrite) or a fresh array
+    # of the window (ours, returned). A step writes a new array the first time, then works in place.
+    state = ["input", "input"]
+    for step in range(4 if jitter is not None else 0):
+        op = params[0]["order"][step]
+        shared = _step_matrix(op, params[0], images) if pooled and op in (0, 1, 2) else None
+        for i in (0, 1):
+            p = params[i]
+            op = p["order"][step]
+            if op == 3 and p["hue"] == 0.0:
+                continue
+            img, dst = images[i], None
+            if step < full_steps[i]:
+                if state[i] == "input":
+                    dst, state[i] = _scratch_array(("full", i), img.shape, img.dtype), "scratch"
+                else:
+                    dst = img
+            elif state[i] == "window":
+                dst = img
+            else:
+                img, state[i] = img[window], "window"
+            if op == 3:
+                images[i] = rotate_hue(img, p["hue"] * 360.0, dst)
+            else:
+                # (a contrast reference is the mean of the image before this step: still the full one)
+                matrix = shared if shared is not None else _step_matrix(op, p, [images[i]])
+                images[i] = cv2.transform(img, matrix, dst=dst)  # uint8 out: rounds, saturates
+    if erase_in_view:
+        # the fill is the mean colour of the whole jittered right image, which is then still full
+        fill = np.round(np.array(cv2.mean(images[1])[:3])).astype(np.uint8)
+    for i in (0, 1):
+        if state[i] != "window":
+            images[i] = images[i][window].copy()
+    for b0, b1, b2, b3 in erase_in_view:
+        images[1][b0:b2, b1:b3] = fill
+
+    out = dict(sample)
+    ly, lx = min(y, 0), min(x, 0)  # the window's offset into itself: 0, or minus the padding before it
+    for key, arr in sample.items():
+        if key in IMAGE_KEYS:
+            out[key] = _crop_or_pad(images[IMAGE_KEYS.index(key)], ly, lx, ch, cw, replicate=True)
+        elif isinstance(arr, np.ndarray) and arr.shape[:2] == (h, w):
+            out[key] = _crop_or_pad(arr, y, x, ch, cw, replicate=False, fill=PAD_VALUES.get(key, 0))
+    return out
 
 
 def build_train_transform(crop: tuple[int, int] | None = (352, 640), jitter: bool = True,

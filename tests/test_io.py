@@ -152,3 +152,17 @@ def test_truncated_jpeg(tmp_path):
     (tmp_path / "t.jpg").write_bytes(data[: len(data) // 2])
     with pytest.raises(FormatError, match="t.jpg: truncated JPEG"):
         io.read_image(tmp_path / "t.jpg")
+
+
+def test_rgb_png_decoded_straight_to_rgb_equals_swapping_the_channels(tmp_path):
+    """8-bit RGB PNGs take the direct RGB decode; the pixels equal an unchanged decode with channels swapped,
+    with or without a transparent-colour (tRNS) chunk."""
+    rgb = np.random.default_rng(4).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    Image.fromarray(rgb).save(tmp_path / "plain.png")
+    Image.fromarray(rgb).save(tmp_path / "trns.png", transparency=tuple(int(v) for v in rgb[0, 0]))
+    for name in ("plain.png", "trns.png"):
+        assert io._is_png_rgb8(tmp_path / name)
+        np.testing.assert_array_equal(io.read_image(tmp_path / name), rgb)
+    Image.fromarray(rgb).convert("RGBA").save(tmp_path / "rgba.png")
+    assert not io._is_png_rgb8(tmp_path / "rgba.png")   # other kinds keep the unchanged decode
+    np.testing.assert_array_equal(io.read_image(tmp_path / "rgba.png"), rgb)

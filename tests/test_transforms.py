@@ -344,3 +344,45 @@ def test_crop_and_pad_on_the_real_kitti_sample(shared_data):
                 np.testing.assert_array_equal(out[key][inside], full[key])
             assert int(out["valid"].sum()) == int(full["valid"].sum()) == 55068
             assert float(out["disp"].sum()) == pytest.approx(float(full["disp"].sum()))
+
+
+def _step_by_step(transform: Compose, sample: dict, rng: np.random.Generator) -> dict:
+    """The chain applied one step at a time (each step's own __call__, no fusion)."""
+    for step in transform.transforms:
+        sample = step(sample, rng)
+    return sample
+
+
+@pytest.mark.parametrize("size,crop", [((120, 300), (64, 128)),    # crop inside the image
+                                       ((50, 200), (64, 96)),      # taller than the image: rows padded
+                                       ((90, 70), (64, 96)),       # wider than the image: columns padded
+                                       ((120, 300), (64, 40)),     # a window too narrow to fuse
+                                       ((40, 60), (64, 96))])      # padded on both axes
+def test_fused_chain_equals_the_steps_one_by_one(size, crop):
+    """Compose runs jitter → erase → crop on the crop window only; outputs stay those of the unfused steps
+    (contrast and the erase fill still see the whole image), bit for bit, whatever the draws."""
+    h, w = size
+    rng = np.random.default_rng(h * w)
+    s = ramp_sample(h, w)
+    s["left"] = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    s["right"] = np.clip(s["left"].astype(int) + rng.integers(-30, 31, (h, w, 3)), 0, 255).astype(np.uint8)
+    s["super_pixel_label"] = np.arange(h * w, dtype=np.int32).reshape(h, w)
+    for kwargs in ({}, {"asymmetric_prob": 1.0, "erase_prob": 1.0}, {"jitter": False, "erase_prob": 1.0},
+                   {"erase_prob": 0.0}):
+        t = build_train_transform(crop=crop, erase_size=(5, 40), **kwargs)
+        for seed in range(25):
+            fused = t(s, np.random.default_rng(seed))
+            steps = _step_by_step(t, s, np.random.default_rng(seed))
+            assert fused.keys() == steps.keys()
+            for key in ("left", "right", "disp", "valid", "nocc", "super_pixel_label"):
+                np.testing.assert_array_equal(fused[key], steps[key], err_msg=f"{kwargs} seed {seed} {key}")
+
+
+def test_fused_chain_returns_fresh_images():
+    s = ramp_sample(100, 200)
+    t = build_train_transform(crop=(64, 128), jitter=False, erase_prob=1.0, erase_size=(5, 9))
+    out = t(s, np.random.default_rng(0))
+    for key in ("left", "right"):
+        assert not np.shares_memory(out[key], s[key])
+        out[key][...] = 0  # writing the output never reaches the decoded sample
+    assert s["left"].any() and s["right"].any()

@@ -22,7 +22,7 @@ def _png(path: Path, bits: int) -> tuple[np.ndarray, np.ndarray]:
     if raw.ndim != 2 or raw.dtype.itemsize * 8 != bits:
         got = f"{raw.shape[2] if raw.ndim == 3 else 1}-channel {raw.dtype.itemsize * 8}-bit"
         raise FormatError(path, f"expected a single-channel {bits}-bit PNG, got a {got} image")
-    return raw.astype(np.float32), raw > 0
+    return raw, raw > 0  # integers: Decoder.__call__ converts and scales them in one pass
 
 
 def _float(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +43,10 @@ class Decoder:
     def __call__(self, path: Path, scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         disp, valid = self.read(Path(path))
         divisor = scale if scale is not None else (self.scale or 1.0)
-        disp = disp.astype(np.float32, copy=False)
+        if disp.dtype != np.float32:  # integer PNG values: convert and scale in one pass (same float32 result)
+            if divisor == 1.0:
+                return disp.astype(np.float32), valid
+            return np.divide(disp, np.float32(divisor), dtype=np.float32), valid
         if divisor != 1.0:
             own = disp.flags.writeable and disp.base is None  # a fresh array: divide in place
             disp = np.divide(disp, np.float32(divisor), out=disp if own else None)
