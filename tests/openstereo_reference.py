@@ -76,10 +76,24 @@ def reference_output(stem: str) -> np.ndarray:
 
 
 def difference(pred: np.ndarray, ref: np.ndarray) -> dict[str, float]:
-    """The figures the pass marks are stated in (px): max, mean, 99th percentile, share of pixels > 1e-2 px."""
+    """The figures the pass marks are stated in (px): max, mean, 99th percentile, share of pixels > 1e-3, 1e-2
+    and 1 px."""
     d = np.abs(np.asarray(pred, np.float64).reshape(ref.shape) - ref.astype(np.float64))
     return {"max": float(d.max()), "mean": float(d.mean()), "p99": float(np.percentile(d, 99)),
-            "frac_gt_1e-2": float((d > 1e-2).mean()), "frac_gt_1e-3": float((d > 1e-3).mean())}
+            "frac_gt_1e-2": float((d > 1e-2).mean()), "frac_gt_1e-3": float((d > 1e-3).mean()),
+            "frac_gt_1": float((d > 1).mean())}
+
+
+# NMRF's pass mark (README section 6, revised 2026-12-19). Not a max-abs mark: a port that is not bit-exact flips
+# discrete choices (seed top-k, argmax over candidate labels) on isolated pixels, and which ones flip depends on
+# the CPU's vector width (upstream itself, on an AVX2-only EPYC: 0.35 % > 1e-2 px, 0.07 % > 1 px, p99 1.4e-3).
+# A wrong layer shows as 0.1 px and more nearly everywhere, which every one of the three bounds catches.
+NMRF_MARK = {"frac_gt_1e-2": 0.01, "frac_gt_1": 0.0025, "p99": 5e-3}
+
+
+def meets_nmrf_mark(d: dict[str, float]) -> bool:
+    """`difference` figures within NMRF's revised pass mark."""
+    return all(d[key] <= bound for key, bound in NMRF_MARK.items())
 
 
 def state_dict_entries(model: torch.nn.Module) -> list[tuple[str, list[int], str]]:

@@ -19,7 +19,10 @@ from train_toys import one_torch_thread  # noqa: F401 (autouse fixture)
 
 VARIANTS = {"lightstereo-s": "lightstereo_s", "lightstereo-m": "lightstereo_m", "lightstereo-l": "lightstereo_l",
             "lightstereo-lx": "lightstereo_lx"}
-MAX_MARK, MEAN_MARK = 1e-2, 5e-4   # the README's pass marks for LightStereo (px)
+# The README's pass marks for LightStereo (px): about 4× the worst max and 3× the worst mean self-variation of
+# upstream itself (2 threads, oneDNN off, 1e-6 input noise), so they hold on any CPU (AVX2 or AVX-512) and thread
+# count, while a wrong layer moves the output by far more than 1e-2 px.
+MAX_MARK, MEAN_MARK = 1e-2, 5e-4
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -51,7 +54,8 @@ def test_any_input_size_is_padded_inside_and_cropped_back():
         out = model(crop_l, crop_r)
         padded = model(F.pad(crop_l, (0, 20, 0, 24), mode="replicate"), F.pad(crop_r, (0, 20, 0, 24), mode="replicate"))
     assert out.shape == (1, 1, 200, 300)
-    assert torch.equal(out, padded[..., :200, :300])   # the same replicate padding to 224×320, cropped back
+    # exact: the same replicate padding to 224×320, cropped back; one process, the same ops on the same tensor
+    assert torch.equal(out, padded[..., :200, :300])
 
 
 def test_training_output_and_upstreams_loss():
@@ -70,11 +74,12 @@ def test_training_output_and_upstreams_loss():
         d = (a - gt)[keep].abs().double()
         return torch.where(d < 1, 0.5 * d * d, d - 0.5).mean()
     expected = smooth_l1(disp_pred.detach()) + 0.3 * smooth_l1(disp_4.detach())
+    # rel 1e-5: the model sums in float32 (≈1e-7 relative per op over 8k pixels), the check in float64
     assert float(loss.detach()) == pytest.approx(float(expected), rel=1e-5)
     loss.backward()
     assert all(p.grad is not None for p in model.parameters())
     nothing = model.loss([disp_4, disp_pred], torch.zeros_like(gt), valid)
-    assert float(nothing) == 0.0 and nothing.requires_grad
+    assert float(nothing) == 0.0 and nothing.requires_grad       # exact: no pixel supervised, nothing summed
 
 
 def test_bad_arguments_and_backbone_weights(tmp_path):
@@ -89,6 +94,7 @@ def test_bad_arguments_and_backbone_weights(tmp_path):
     good = tmp_path / "mobilenetv2_100.pth"
     torch.save(trunk.state_dict(), good)                 # a timm ImageNet file: head entries included
     model = create_model("lightstereo-s", pretrained_backbone=str(good))
+    # exact: loading copies tensors, no arithmetic
     assert torch.equal(model.backbone.conv_stem.weight, trunk.conv_stem.weight)
     assert torch.equal(model.backbone.block4[0].conv_pwl.weight, trunk.blocks[5][0].conv_pwl.weight)
     from stereo.models import load_model, save_checkpoint
@@ -169,6 +175,7 @@ def test_reference_crop_through_orchestrate_evaluate(shared_data, tmp_path, open
     from stereo.transforms import normalize
     root = write_reference_crop(shared_data, tmp_path / "data")
     left, _ = reference_inputs()
+    # exact: the same float32 ops in the same order as the README's normalisation (PNG round trip is lossless)
     assert torch.equal(normalize(read_image(root / "trainingQ" / "Motorcycle" / "im0.png")), left)
     preds = tmp_path / "preds"
     code = main(["evaluate", "--format", "middlebury", "--root", str(root), "--resolution", "Q", "--subset",

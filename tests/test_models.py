@@ -85,18 +85,20 @@ def test_sequence_loss_by_hand():
     valid = torch.tensor([[[[True, True, True, True]]]])
     p1 = torch.tensor([[[[1.5, 7.0, 9.0, 9.0]]]])            # errors 0.5 (→ 0.125), 3 (→ 2.5)
     p2 = torch.tensor([[[[1.0, 4.0, 9.0, 9.0]]]])            # zero error
+    # pytest.approx's default rel 1e-6: float32 sums of a few dyadic values (exact or within one rounding)
     assert sequence_loss(p1, gt, valid).item() == pytest.approx((0.125 + 2.5) / 2)
     assert sequence_loss([p1, p2], gt, valid, weights=[0.5, 1.0]).item() == pytest.approx(0.5 * 1.3125)
     assert sequence_loss([p1, p2], gt, valid).item() == pytest.approx(0.9 * 1.3125)   # gamma^(n-1-i)
     valid[..., 1] = False
     assert sequence_loss(p1, gt, valid).item() == pytest.approx(0.125)
-    assert sequence_loss(p1, gt, torch.zeros_like(valid)).item() == 0.0
+    assert sequence_loss(p1, gt, torch.zeros_like(valid)).item() == 0.0     # exact: nothing supervised
 
 
 def test_cost_volumes_and_regression_by_hand():
     left = torch.arange(2 * 4 * 5, dtype=torch.float32).view(1, 2, 4, 5)
     right = torch.ones(1, 2, 4, 5) * 2
     vol = correlation_volume(left, right, 3)
+    # approx (rel 1e-6) for the float32 means of small integers; exact zeros where nothing is summed
     assert vol[0, 2, 1, 3].item() == pytest.approx((left[0, 0, 1, 3] * 2 + left[0, 1, 1, 3] * 2).item() / 2)
     assert vol[0, 2, :, :2].abs().sum() == 0                 # x - d outside the right image
     gwc = groupwise_correlation_volume(left, right, 3, groups=2)
@@ -105,6 +107,7 @@ def test_cost_volumes_and_regression_by_hand():
     assert soft_argmin(cost).item() == pytest.approx(2.0)
     flat = torch.full((1, 1, 3, 4), 7.0)
     up = convex_upsample(flat, torch.randn(1, 9 * 16, 3, 4), 4)
+    # allclose's defaults (rtol 1e-5, atol 1e-8): a convex combination of equal values differs by rounding only
     assert up.shape == (1, 1, 12, 16) and torch.allclose(up, torch.full_like(up, 7.0))
 
 
@@ -112,7 +115,7 @@ def test_fill_invalid_rows_takes_the_farther_neighbour():
     disp = np.array([[0, 5, 0, 0, 2, 0], [0, 0, 0, 0, 0, 0]], np.float32)
     valid = disp > 0
     out = fill_invalid_rows(disp, valid)
-    np.testing.assert_array_equal(out[0], [5, 5, 2, 2, 2, 2])
+    np.testing.assert_array_equal(out[0], [5, 5, 2, 2, 2, 2])    # exact: values are copied, not computed
     np.testing.assert_array_equal(out[1], [0, 0, 0, 0, 0, 0])    # no valid pixel in the row
 
 
@@ -149,7 +152,7 @@ def test_checkpoint_round_trip(tmp_path):
     assert not loaded.training
     x = torch.randn(1, 3, 32, 64)
     with torch.no_grad():
-        assert torch.equal(model(x, x), loaded(x, x))
+        assert torch.equal(model(x, x), loaded(x, x))     # exact: the same weights, ops and input in one process
     assert torch.load(path, weights_only=True)["extra_info"] == "kept"
     assert not list(tmp_path.glob("*.tmp"))
     with pytest.raises(ModelError, match="holds model 'corr2d-s', not 'gwcnet'"):

@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from openstereo_reference import (REFERENCE, apply_rule, difference, manifest, manifest_entries, reference_inputs,
-                                  reference_output, rule_state_dict, state_dict_entries, write_reference_crop)
+from openstereo_reference import (REFERENCE, apply_rule, difference, manifest, manifest_entries, meets_nmrf_mark,
+                                  reference_inputs, reference_output, rule_state_dict, state_dict_entries,
+                                  write_reference_crop)
 from conftest import require
 from stereo.errors import ModelError
 from stereo.models import create_model, load_weights
@@ -39,7 +40,8 @@ def test_reference_disparity_meets_the_pass_mark(model):
         torch.set_num_threads(threads)
     assert pred.shape == (1, 1, 256, 512) and pred.dtype == torch.float32
     d = difference(pred[0, 0].numpy(), reference_output(STEM))
-    assert d["frac_gt_1e-2"] <= 0.0025 and d["p99"] <= 2e-3, d
+    # the revised mark (NMRF_MARK): float32 across CPU types (AVX-512 vs AVX2) moves isolated pixels, not the bulk
+    assert meets_nmrf_mark(d), d
 
 
 def test_eval_accepts_any_size_and_crops_back(model):
@@ -51,7 +53,8 @@ def test_eval_accepts_any_size_and_crops_back(model):
         padded = net.predict(torch.nn.functional.pad(left, (0, 28, 0, 26), mode="replicate"),
                              torch.nn.functional.pad(right, (0, 28, 0, 26), mode="replicate"))["disp"]
     assert out.shape == (1, 1, 70, 100)
-    # eval pads right/bottom by replication to /32 itself: the same as padding by hand and cropping
+    # eval pads right/bottom by replication to /32 itself: the same as padding by hand and cropping. Exact, no
+    # tolerance: both calls run the same operations on the same padded tensor in one process.
     assert torch.equal(out[0, 0], padded[0, :70, :100])
 
 
@@ -90,7 +93,7 @@ def test_reference_crop_through_orchestrate_evaluate(shared_data, tmp_path, mode
         torch.set_num_threads(threads)
     assert code == 0, capsys.readouterr().err
     d = difference(read_pfm(preds / "Motorcycle.pfm"), reference_output(STEM))
-    assert d["frac_gt_1e-2"] <= 0.0025 and d["p99"] <= 2e-3, d
+    assert meets_nmrf_mark(d), d          # the same revised mark as above: the CLI path must not add error
 
     # a wrongly shaped entry: refused naming the file and the key, exit 2, nothing predicted
     state = torch.load(ckpt, weights_only=True)

@@ -57,6 +57,7 @@ def test_downsample_hand_computed_blocks():
     disp, labels, expected = _hand_blocks()
     out = downsample_disp(torch.from_numpy(disp)[None], torch.from_numpy(labels)[None])
     assert out.shape == (1, 1, 2, 4)
+    # exact: downsample only selects input values (medians), it computes nothing (README section 5)
     np.testing.assert_array_equal(out[0].numpy(), expected)
 
 
@@ -80,7 +81,7 @@ def test_downsample_equals_upstream_exactly():
     labels = torch.from_numpy(np.load(OUTPUTS / "nmrf_downsample_labels.npy"))[None]
     out = downsample_disp(disp, labels)[0].numpy()
     ref = np.load(OUTPUTS / "nmrf_downsample_out.npy")
-    np.testing.assert_array_equal(out, ref)
+    np.testing.assert_array_equal(out, ref)     # exact, as README section 5 asks: selection, no arithmetic
     assert np.bincount((ref > 0).sum(-1).ravel(), minlength=5)[1:].tolist() == [1710, 270, 64, 4]
 
 
@@ -103,6 +104,7 @@ def test_superpixels_cached_once_outside_the_dataset_and_cropped(shared_data, tm
     labels = read_png16(cached[0]).astype(np.int32)
     assert labels.shape == (540, 960)
     require(OUTPUTS.is_dir(), f"OpenStereo reference outputs at {OUTPUTS}")
+    # exact: integer labels; LSC at one OpenCV thread is deterministic (README section 5)
     np.testing.assert_array_equal(labels[:256, :512], np.load(OUTPUTS / "nmrf_downsample_labels.npy"))
     got = sample["super_pixel_label"]
     assert got.shape == crop and got.dtype == np.int32
@@ -154,6 +156,7 @@ def test_a_few_training_steps_lower_the_loss(shared_data, tmp_path):
                 losses.append(float(compute_loss(model, model, batch, "cpu", 192, nullcontext(), False)))
     finally:
         torch.set_num_threads(threads)
+    # a behaviour bound, not a float comparison: four steps on one crop must cut its loss by at least 10 %
     assert np.isfinite(losses).all() and losses[1] < 0.9 * losses[0], losses
 
 
@@ -164,6 +167,7 @@ def test_proposal_loss_by_hand():
                           [21.0, 25.0, 0.0, 0.0]])    # 25 is within 8 px of the closer mode 21: dropped
     # smooth L1: 0.5·0.5² + 0.5·1² + (60 − 0.5) in row 1, 0.5·1² in row 2; four supervised modes
     expected = (0.125 + 0.5 + 59.5 + 0.5) / 4
+    # rel 1e-6: a float32 mean of four dyadic terms is exact or within one rounding of float64's
     assert float(proposal_loss(proposals, modes, max_disp=192)) == pytest.approx(expected, rel=1e-6)
     # modes at or beyond 192 are not supervised (the 100 above is; 250 is not)
     modes[0, 3] = 250.0
