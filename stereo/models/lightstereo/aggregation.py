@@ -75,14 +75,19 @@ class Aggregation(nn.Module):
             self.att4 = AttentionModule(4 * c, backbone_channels[2])
 
     def forward(self, x, features_left):
-        x = self.conv0(x)
-        if self.left_att:
-            x = self.att0(x, features_left[0])
-        conv2 = self.conv2(self.conv1(x))
-        if self.left_att:
-            conv2 = self.att2(conv2, features_left[1])
-        conv4 = self.conv4(self.conv3(conv2))
-        if self.left_att:
-            conv4 = self.att4(conv4, features_left[2])
-        conv5 = F.relu(self.conv5(conv4) + self.redir2(conv2), inplace=True)
-        return F.relu(self.conv6(conv5) + self.redir1(x), inplace=True)
+        # encoder: level i is (stride-2 entry block, blocks at that level, attention by the image's level-i
+        # features); level 0 has no entry block. Every level's output is kept as a skip for the decoder.
+        levels = ((None, self.conv0, "att0"), (self.conv1, self.conv2, "att2"), (self.conv3, self.conv4, "att4"))
+        skips = []
+        for image_features, (entry, body, attention) in zip(features_left, levels):
+            if entry is not None:
+                x = entry(x)
+            x = body(x)
+            if self.left_att:
+                x = getattr(self, attention)(x, image_features)
+            skips.append(x)
+        # decoder: up ×2, plus the redirected skip of the finer level, ReLU; the coarsest skip is where it starts
+        y = skips.pop()
+        for up, redirect in ((self.conv5, self.redir2), (self.conv6, self.redir1)):
+            y = F.relu(up(y) + redirect(skips.pop()), inplace=True)
+        return y
