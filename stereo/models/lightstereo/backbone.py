@@ -83,15 +83,18 @@ class Backbone(nn.Module):
         self.output_channels = list(channels[::-1])
 
     def forward(self, images):
-        c1 = self.block0(self.bn1(self.conv_stem(images)))  # 1/2
-        c2 = self.block1(c1)                                  # 1/4
-        c3 = self.block2(c2)                                  # 1/8
-        c4 = self.block3(c3)                                  # 1/16
-        c5 = self.block4(c4)                                  # 1/32
-        p4 = self.fpn_layer4(c5, c4)
-        p3 = self.fpn_layer3(p4, c3)
-        p2 = self.out_conv(self.fpn_layer2(p3, c2))
-        return [p2, p3, p4, c5]
+        # the trunk's five stages (strides 2, 4, 8, 16, 32); the 1/2 one feeds only the next stage
+        x = self.bn1(self.conv_stem(images))
+        trunk = []
+        for stage in (self.block0, self.block1, self.block2, self.block3, self.block4):
+            x = stage(x)
+            trunk.append(x)
+        # FPN top-down: from 1/32 fuse 1/16, then 1/8, then 1/4; the finest level gets the output conv
+        pyramid = [trunk[-1]]
+        for fpn, lateral in zip((self.fpn_layer4, self.fpn_layer3, self.fpn_layer2), trunk[-2:0:-1]):
+            pyramid.insert(0, fpn(pyramid[0], lateral))
+        pyramid[0] = self.out_conv(pyramid[0])
+        return pyramid
 
 
 def load_imagenet_weights(trunk: nn.Module, path: str | Path, timm_name: str) -> None:
