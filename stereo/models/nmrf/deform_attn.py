@@ -18,18 +18,20 @@ def deformable_sample(value: torch.Tensor, shapes: list[tuple[int, int]], locati
                       weights: torch.Tensor) -> torch.Tensor:
     """value [N, ΣHW, M, D]; locations [N, Lq, M, L, P, 2] in [0, 1] (x, y); weights [N, Lq, M, L, P]
     → [N, Lq, M·D]."""
-    N, _, M, D = value.shape
-    _, Lq, _, L, P, _ = locations.shape
-    grids = 2 * locations - 1
-    per_level = value.split([h * w for h, w in shapes], dim=1)
-    sampled = []
+    batch, _, heads, channels = value.shape
+    queries, levels, points = locations.shape[1], locations.shape[3], locations.shape[4]
+    # every (image, head) pair is one grid_sample batch entry; grid_sample wants coordinates in [-1, 1]
+    grid = (locations * 2 - 1).permute(0, 2, 1, 3, 4, 5).flatten(0, 1)      # [N·M, Lq, L, P, 2]
+    samples, start = [], 0
     for level, (h, w) in enumerate(shapes):
-        v = per_level[level].flatten(2).transpose(1, 2).reshape(N * M, D, h, w)
-        g = grids[:, :, :, level].transpose(1, 2).flatten(0, 1)           # [N·M, Lq, P, 2]
-        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
-    w = weights.transpose(1, 2).reshape(N * M, 1, Lq, L * P)
-    out = (torch.stack(sampled, dim=-2).flatten(-2) * w).sum(-1).view(N, M * D, Lq)
-    return out.transpose(1, 2).contiguous()
+        maps = value[:, start:start + h * w].permute(0, 2, 3, 1).reshape(batch * heads, channels, h, w)
+        samples.append(F.grid_sample(maps, grid[:, :, level], mode="bilinear", padding_mode="zeros",
+                                     align_corners=False))                     # [N·M, D, Lq, P]
+        start += h * w
+    # the weighted sum over every level's points at once: [N·M, D, Lq]
+    mix = weights.permute(0, 2, 1, 3, 4).reshape(batch * heads, 1, queries, levels * points)
+    out = (torch.cat(samples, dim=-1) * mix).sum(-1)
+    return out.view(batch, heads * channels, queries).permute(0, 2, 1).contiguous()
 
 
 class MSDeformAttn(nn.Module):
