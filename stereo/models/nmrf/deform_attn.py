@@ -51,22 +51,22 @@ class MSDeformAttn(nn.Module):
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
-        """Zero offsets' weights; biases point head h at angle 2πh/heads, point i at distance i+1; uniform
-        attention; Xavier value/output projections."""
-        nn.init.zeros_(self.sampling_offsets.weight)
-        angles = torch.arange(self.n_heads, dtype=torch.float32) * (2.0 * math.pi / self.n_heads)
-        grid = torch.stack([angles.cos(), angles.sin()], -1)
-        grid = (grid / grid.abs().max(-1, keepdim=True)[0]).view(self.n_heads, 1, 1, 2)
-        grid = grid.repeat(1, self.n_levels, self.n_points, 1)
-        grid = grid * torch.arange(1, self.n_points + 1, dtype=torch.float32).view(1, 1, -1, 1)
+        """Offsets start as a fixed pattern: head h looks along the angle 2πh/heads (direction scaled onto the
+        unit square's border), its point i at i+1 times that step, the same on every level; their weights are
+        zero. Attention starts uniform (zero weight and bias); value/output projections are Xavier, bias 0."""
+        heads, levels, points = self.n_heads, self.n_levels, self.n_points
+        theta = torch.arange(heads, dtype=torch.float32) * (2.0 * math.pi / heads)
+        step = torch.stack((theta.cos(), theta.sin()), dim=1)
+        step = step / step.abs().max(dim=1, keepdim=True).values
+        reach = torch.arange(1, points + 1, dtype=torch.float32)
+        pattern = (step[:, None, None, :] * reach[None, None, :, None]).expand(heads, levels, points, 2)
+        for layer, init_weight in ((self.sampling_offsets, nn.init.zeros_), (self.attention_weights, nn.init.zeros_),
+                                   (self.value_proj, nn.init.xavier_uniform_),
+                                   (self.output_proj, nn.init.xavier_uniform_)):
+            init_weight(layer.weight)
+            nn.init.zeros_(layer.bias)
         with torch.no_grad():
-            self.sampling_offsets.bias.copy_(grid.view(-1))
-        nn.init.zeros_(self.attention_weights.weight)
-        nn.init.zeros_(self.attention_weights.bias)
-        nn.init.xavier_uniform_(self.value_proj.weight)
-        nn.init.zeros_(self.value_proj.bias)
-        nn.init.xavier_uniform_(self.output_proj.weight)
-        nn.init.zeros_(self.output_proj.bias)
+            self.sampling_offsets.bias.copy_(pattern.reshape(-1))
 
     def forward(self, query: torch.Tensor, reference_points: torch.Tensor, value_in: torch.Tensor,
                 shapes: list[tuple[int, int]]) -> torch.Tensor:
