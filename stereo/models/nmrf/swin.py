@@ -43,18 +43,18 @@ class WindowAttention(nn.Module):
         trunc_normal_(self.relative_position_bias_table, std=0.02)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        Bw, N, C = x.shape
-        qkv = self.qkv(x).reshape(Bw, N, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv[0], qkv[1], qkv[2]
-        attn = (q * self.scale) @ k.transpose(-2, -1)
-        bias = self.relative_position_bias_table[self.relative_position_index.view(-1)].view(N, N, -1)
-        attn = attn + bias.permute(2, 0, 1).contiguous().unsqueeze(0)
+        """x [windows, tokens, C]; mask [window positions, tokens, tokens] for shifted windows, else None."""
+        windows, tokens, channels = x.shape
+        heads = self.num_heads
+        q, k, v = self.qkv(x).view(windows, tokens, 3, heads, channels // heads).permute(2, 0, 3, 1, 4).unbind(0)
+        logits = torch.matmul(q * self.scale, k.transpose(-2, -1)) + self.position_bias(tokens)[None]
         if mask is not None:
-            nW = mask.shape[0]
-            attn = attn.view(Bw // nW, nW, self.num_heads, N, N) + mask.unsqueeze(1).unsqueeze(0)
-            attn = attn.view(-1, self.num_heads, N, N)
-        attn = attn.softmax(dim=-1)
-        return self.proj((attn @ v).transpose(1, 2).reshape(Bw, N, C))
+            # windows are ordered (image, window position): each position has its own region mask
+            positions = mask.shape[0]
+            logits = logits.view(-1, positions, heads, tokens, tokens) + mask[None, :, None]
+            logits = logits.flatten(0, 1)
+        mixed = torch.matmul(logits.softmax(dim=-1), v)                   # [windows, heads, tokens, C/heads]
+        return self.proj(mixed.transpose(1, 2).reshape(windows, tokens, channels))
 
 
 class SwinBlock(nn.Module):
