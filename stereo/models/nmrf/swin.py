@@ -17,16 +17,14 @@ SWIN_MASK_FILL = -100.0  # Swin's value between tokens of different regions in a
 
 def window_partition(x: torch.Tensor, ws: int) -> torch.Tensor:
     """B×H×W×C → (B·nW)×ws×ws×C, windows in row-major order."""
-    B, H, W, C = x.shape
-    x = x.view(B, H // ws, ws, W // ws, ws, C).permute(0, 1, 3, 2, 4, 5)
-    return x.reshape(-1, ws, ws, C)
+    tiles = x.unflatten(1, (-1, ws)).unflatten(3, (-1, ws))           # B, H/ws, ws, W/ws, ws, C
+    return tiles.transpose(2, 3).flatten(0, 2)
 
 
 def window_merge(windows: torch.Tensor, ws: int, H: int, W: int) -> torch.Tensor:
     """Inverse of `window_partition`."""
-    B = windows.shape[0] // ((H // ws) * (W // ws))
-    x = windows.view(B, H // ws, W // ws, ws, ws, -1).permute(0, 1, 3, 2, 4, 5)
-    return x.reshape(B, H, W, -1)
+    tiles = windows.unflatten(0, (-1, H // ws, W // ws))              # B, H/ws, W/ws, ws, ws, C
+    return tiles.transpose(2, 3).reshape(tiles.shape[0], H, W, windows.shape[-1])
 
 
 class WindowAttention(nn.Module):
@@ -41,6 +39,11 @@ class WindowAttention(nn.Module):
         self.qkv = nn.Linear(dim, dim * 3)
         self.proj = nn.Linear(dim, dim)
         trunc_normal_(self.relative_position_bias_table, std=0.02)
+
+    def position_bias(self, tokens: int) -> torch.Tensor:
+        """[heads, tokens, tokens]: the learned bias of each (query, key) offset inside a window."""
+        table = self.relative_position_bias_table[self.relative_position_index.flatten()]
+        return table.view(tokens, tokens, self.num_heads).permute(2, 0, 1)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """x [windows, tokens, C]; mask [window positions, tokens, tokens] for shifted windows, else None."""
