@@ -187,15 +187,22 @@ class DPN(nn.Module):
         else:
             init_linear_and_norm(m)
 
+    def local_maxima(self, prob: torch.Tensor, k: int) -> torch.Tensor:
+        """The k most probable bins among the local maxima of each distribution [M, D] → [M, k] (long).
+
+        A bin that is not a maximum of its 3-neighbourhood is lowered to `eps` (bins already at or below `eps`
+        keep their value), so maxima always rank first; the ranking needs no gradient."""
+        neighbourhood_max = F.max_pool1d(prob[:, None], kernel_size=3, stride=1, padding=1)[:, 0]
+        lowered = torch.where((prob != neighbourhood_max) & (prob > self.eps), self.eps, prob.detach())
+        return lowered.topk(k, dim=-1).indices
+
     def forward(self, cost_volume: torch.Tensor, left_features: list[torch.Tensor]):
         B, G, D, H, W = cost_volume.shape
-        cost_volume = cost_volume.permute(0, 3, 4, 1, 2).reshape(B * H * W, G, D)
-        prob = F.softmax(self.mlp(cost_volume).squeeze(-2), dim=-1)
-        peak = F.max_pool1d(prob.unsqueeze(-2), kernel_size=3, stride=1, padding=1).squeeze(-2)
-        suppressed = prob.detach().clone()
-        suppressed[(prob != peak) & (prob > self.eps)] = self.eps
-        _, seeds = torch.topk(suppressed, self.num_proposals, dim=-1)
-        context = self.proj(left_features[0]).permute(0, 2, 3, 1)
-        memory, seeds = self.propagation(cost_volume, seeds, context)
-        labels = F.relu(self.prop_head(memory).view(-1, *seeds.shape) + seeds[None])
-        return cost_volume, prob, seeds, labels
+        # one cost profile per 1/8-resolution pixel, pixels in (batch, row, column) order
+        profiles = cost_volume.permute(0, 3, 4, 1, 2).reshape(B * H * W, G, D)
+        prob = self.mlp(profiles)[:, 0].softmax(dim=-1)
+        context = self.proj(left_features[0]).permute(0, 2, 3, 1)        # [B, H, W, context_dim]
+        memory, seeds = self.propagation(profiles, self.local_maxima(prob, self.num_proposals), context)
+        # each seed moves by its predicted residual; disparities stay non-negative
+        labels = F.relu(seeds[None] + self.prop_head(memory).view(1, *seeds.shape))
+        return profiles, prob, seeds, labels
