@@ -40,7 +40,7 @@ from stereo.models.checkpoint import atomic_torch_save, model_state
 from stereo.models.loss import sequence_loss
 from stereo.superpixels import LABEL_KEY as SUPERPIXELS, AddSuperpixels
 from stereo.tracking import open_trackers
-from stereo.transforms import Compose, collate
+from stereo.transforms import Compose, build_train_transform, collate
 
 LAST, FINAL, LOG = "last.pt", "final.pt", "log.jsonl"
 SUPERPIXEL_CACHE = "superpixel-cache"  # default cache of LSC labels, beside the run folder
@@ -224,10 +224,6 @@ def _build_model(config: TrainConfig) -> torch.nn.Module:
 
 
 def _training_transform(config: TrainConfig):
-    try:
-        from stereo.transforms import build_train_transform
-    except ImportError:
-        raise TrainingError("stereo.transforms.build_train_transform is not available in this installation") from None
     try:
         return build_train_transform(crop=config.crop, **config.augment)
     except TypeError as exc:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from stereo.datasets.base import (DatasetOptions, Family, Sample, SampleFiles, StereoDataset,  # noqa: F401
                                   Transform, check_sample)
+from stereo.datasets import families  # the modules `_load_all` imports on first use (each registers itself)
 from stereo.errors import DatasetError
 
 _FAMILIES: dict[str, Family] = {}
@@ -32,7 +33,6 @@ def _load_all() -> None:
     global _loaded
     if _loaded:
         return
-    from stereo.datasets import families
     for info in sorted(pkgutil.iter_modules(families.__path__), key=lambda m: m.name):
         importlib.import_module(f"{families.__name__}.{info.name}")
     _loaded = True

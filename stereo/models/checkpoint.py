@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
+from stereo.models.registry import canonical_name, create_model, is_import_path
 
 REQUIRED = ("model_name", "model_args", "model_state")
 LAYOUTS = ("stereo", "openstereo", "state_dict")
@@ -252,8 +253,6 @@ def load_into(model: nn.Module, path, model_name: str, map_location: str | torch
     """Load the weights of `path` (any layout) into `model`, built by the caller as `model_name`; returns the
     layout found. `role` names the file in messages (e.g. "init checkpoint"). Strict unless `strict=False`
     (`load_weights`: a partial load, for fine-tuning from a checkpoint with another head)."""
-    from stereo.models import canonical_name
-
     layout, state, recorded = detect_layout(read_file(path, map_location), path)
     check_recorded_model(path, recorded, getattr(model, "model_name", None) or canonical_name(model_name)[0])
     load_weights(model, state, source=f"{role} {path} ({layout} layout)", strict=strict)
@@ -270,8 +269,6 @@ def load_model(path, model_name: str | None = None, model_args: dict | None = No
     `INIT_ONLY_ARGS`. The layout found is left in `model.checkpoint_layout`. `strict=False`: a partial load
     (`load_weights`), the parts the file lacks keep the new model's initialisation.
     """
-    from stereo.models import canonical_name, create_model, is_import_path
-
     obj = read_file(path, map_location)
     layout, state, recorded = detect_layout(obj, path)
     if model_name is None:

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
+from stereo.models.checkpoint import read_state_dict, strict_mismatch
 from stereo.models.timm_import import import_timm
 
 # timm trunk and the channels of its 1/32, 1/16, 1/8, 1/4 stages (deepest first)
@@ -103,8 +104,6 @@ def load_imagenet_weights(trunk: nn.Module, path: str | Path, timm_name: str) ->
     Classifier/head entries the features-only trunk lacks are ignored; every trunk entry must be present with its
     shape, otherwise ModelError naming the file and the first keys at fault.
     """
-    from stereo.models.checkpoint import read_state_dict, strict_mismatch
-
     path = Path(path)
     state = read_state_dict(path)
     own = trunk.state_dict()
