@@ -42,7 +42,7 @@ def running_nodes(store, patterns: list[str]):
 
 def cancel_nodes(store, nodes, runs_dir: Path) -> tuple[list[dict], list[dict]]:
     """Mark, scancel and release `nodes`; returns (cancelled, skipped) as rows for the output."""
-    from orchestrator.running.executors.slurm import CANCEL_FILE, newest_job_id
+    from orchestrator.running.executors.slurm_accounting import CANCEL_FILE, newest_job_id
     from orchestrator.store import INTERRUPTED
     cancelled, skipped, ids = [], [], []
     for n in nodes:

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Any, Iterable
+from typing import Any
 
-from tqdm import tqdm
+from orchestrator.running.display import progress  # noqa: F401  (the commands' progress bars)
 
 
 def json_text(obj: Any, indent: int | None = None) -> str:
@@ -26,16 +26,6 @@ def emit_json(obj: Any) -> None:
     """Write exactly one JSON object on stdout."""
     sys.stdout.write(json_text(obj) + "\n")
     sys.stdout.flush()
-
-
-def progress(iterable: Iterable | None = None, total: int | None = None, desc: str = "", **kw) -> tqdm:
-    """A progress bar with ETA on stderr (so stdout stays machine-readable); silent when stderr is not a tty
-    unless forced by the caller."""
-    kw.setdefault("file", sys.stderr)
-    kw.setdefault("dynamic_ncols", True)
-    kw.setdefault("mininterval", 0.5)
-    kw.setdefault("disable", None)  # tqdm: disable on non-tty
-    return tqdm(iterable, total=total, desc=desc, **kw)
 
 
 def add_dataset_arguments(parser, *, allow_name: bool = True) -> None:

@@ -55,7 +55,7 @@ HEADER = f"{'iter':>8} {'loss':>10} {'lr':>10} {'it/s':>7} {'ETA':>8}"
 
 def format_record(line: str) -> str:
     """One log.jsonl line as a table row (the raw line when it is not a training record)."""
-    from orchestrator.running.scheduler import format_seconds
+    from orchestrator.running.display import format_seconds
     try:
         rec = json.loads(line)
     except ValueError:

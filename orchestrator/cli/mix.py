@@ -34,7 +34,8 @@ def register(subparsers) -> None:
 
 def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """(exit code of any rank run, ranking {"ranking_id", "entries", "failures"}) the mixes are built from."""
-    from orchestrator.results.ranking import imported_candidates, rank
+    from orchestrator.results.ranking import rank
+    from orchestrator.results.stored import imported_candidates
     benchmarks = [b.benchmark for b in config.benchmarks]
     if args.use_imported_ranking:
         entries, failures = rank(imported_candidates(store, config), benchmarks)

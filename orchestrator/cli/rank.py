@@ -46,7 +46,7 @@ def register(subparsers) -> None:
 
 def model_metrics(store, model_key: str, config) -> dict[str, float | None]:
     """{benchmark: headline value by the configured metric} of a model node's stored evaluations."""
-    from orchestrator.results.current import headline
+    from orchestrator.results.stored import headline
     metric = {b.benchmark: b.metric for b in config.benchmarks}
     return {e.benchmark: headline(e, metric.get(e.benchmark, e.metric))
             for e in store.evaluations(model_keys=[model_key])}
@@ -117,7 +117,8 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
 def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, dict]:
     """Every fine-tune to the end of its schedule (a run paused by halving continues from its last segment)."""
     from orchestrator.results.budget import budget_figures, stored_fractions
-    from orchestrator.results.ranking import measured_candidates, rank
+    from orchestrator.results.ranking import rank
+    from orchestrator.results.stored import measured_candidates
     from orchestrator.running.scheduler import execute, summarize
     planner, plan, base, singles = planned or plan_rank(config)
     paused = {key: [f for f in fs if f not in planner.fractions]

@@ -51,7 +51,7 @@ def natural_key(text: str) -> list:
 def node_rows(store, experiment_id: int) -> list[dict]:
     """Every node of the experiment as a plain row, in plan order (kind, then name in natural order)."""
     from pathlib import Path
-    from orchestrator.running.scheduler import last_log_record
+    from orchestrator.running.display import last_log_record
     from orchestrator.store import RUNNING
     now = time.time()
     rows = []
@@ -73,7 +73,7 @@ def node_rows(store, experiment_id: int) -> list[dict]:
                      "iters": iters, "progress": progress, "error": n.error, "code_commit": n.code_commit,
                      "code_dirty": n.code_dirty})
     # nodes run as Slurm jobs: newest job and its state
-    from orchestrator.running.executors.slurm import node_slurm_states
+    from orchestrator.running.executors.slurm_accounting import node_slurm_states
     slurm = node_slurm_states((n.key, n.job_id, n.run_dir) for n in nodes if n.state != "done")
     for r in rows:
         r["slurm"] = slurm.get(r["key"])
@@ -135,7 +135,7 @@ def select(rows: list[dict], kinds, states, failed: bool) -> list[dict]:
 
 def render(name: str, summ: list[dict], rows: list[dict], total: int) -> list[str]:
     """The text view: summary table, then one row per node, no line wider than WIDTH."""
-    from orchestrator.running.scheduler import format_seconds
+    from orchestrator.running.display import format_seconds
     lines = [f"experiment {name}: {total} nodes",
              f"{'kind':<9}{'nodes':>6}{'done':>6}{'running':>8}{'failed':>7}{'pending':>8}  {'ETA':>8}"]
     for s in summ:

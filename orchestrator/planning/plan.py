@@ -1,4 +1,4 @@
-"""The run graph: nodes of work with content keys.
+"""The planner: an experiment's configuration turned into the run graph (nodes of work with content keys).
 
 A node's key is a hash of everything that decides its result (model and arguments, the key of the model it
 starts from, each dataset's format, options and file-list fingerprint, the schedule, the seed, the protocol and
@@ -9,88 +9,20 @@ pseudo-stereo source written by `stereo.pseudo`, whose output folder is the trai
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
-import hashlib
 import json
+import os
 import subprocess
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
-
+from typing import Sequence
 
 from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, ModelConfig, key_path
-
-KINDS = ("synth", "pretrain", "finetune", "mix", "segment", "evaluate")
-TRAINING_KINDS = ("pretrain", "finetune", "mix")
-MODEL_ROLES = ("baseline", "single", "mix", "custom")
-
-
-@dataclass
-class PlanNode:
-    """One unit of work. `spec` is everything the job needs (plain data); `deps` are keys that must be done
-    first; role/label/datasets/k describe the row the node stands for in the experiment's tables."""
-
-    key: str
-    kind: str
-    name: str
-    spec: dict
-    deps: list[str]
-    role: str
-    label: str
-    datasets: list[str] = field(default_factory=list)
-    k: int | None = None
-    ranking_id: int | None = None
-    cost: float = 1.0                  # estimated duration, relative (critical-path priority)
-    gpus: int = 1                      # accelerators the node wants (trainings: the configured gpus)
-
-    def as_row(self) -> dict:
-        return {"key": self.key, "kind": self.kind, "name": self.name, "spec": self.spec, "deps": self.deps,
-                "role": self.role, "label": self.label, "datasets": self.datasets, "k": self.k,
-                "ranking_id": self.ranking_id}
-
-
-@dataclass
-class Plan:
-    nodes: dict[str, PlanNode] = field(default_factory=dict)
-
-    def add(self, node: PlanNode) -> PlanNode:
-        existing = self.nodes.get(node.key)
-        if existing is None:
-            self.nodes[node.key] = node
-            return node
-        return existing
-
-    def extend(self, other: "Plan") -> "Plan":
-        for n in other.nodes.values():
-            self.add(n)
-        return self
-
-    def __iter__(self):
-        return iter(self.nodes.values())
-
-    def __len__(self) -> int:
-        return len(self.nodes)
-
-    def select(self, pattern: str) -> list[PlanNode]:
-        """Nodes matching a key prefix, a name, a kind or a row label (`--rerun`)."""
-        return [n for n in self if n.key.startswith(pattern) or pattern in (n.name, n.kind, n.label)]
-
-    def descendants(self, keys: Iterable[str]) -> set[str]:
-        out = set(keys)
-        changed = True
-        while changed:
-            changed = False
-            for n in self:
-                if n.key not in out and any(d in out for d in n.deps):
-                    out.add(n.key)
-                    changed = True
-        return out
-
-
-def content_key(inputs: dict) -> str:
-    """The key of a node: sha256 of its inputs as canonical JSON (sorted keys), 20 hex digits."""
-    text = json.dumps(inputs, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:20]
+from orchestrator.planning.graph import (KINDS, MODEL_ROLES, TRAINING_KINDS, Plan, PlanNode,  # noqa: F401
+                                         content_key, critical_path)  # the graph's types, by their old address too
+from orchestrator.planning.segments import add_segments
+from stereo.datasets.base import file_sha256
+from stereo.errors import StereoError
 
 
 @functools.lru_cache(maxsize=1)
@@ -110,7 +42,6 @@ def code_version() -> tuple[str | None, bool | None]:
 
 
 def file_digest(path: Path) -> str:
-    from stereo.datasets.base import file_sha256
     return file_sha256(path)[:20]
 
 
@@ -296,7 +227,6 @@ class Planner:
         the file is read as data only). Foreign layouts record no name: their keys are checked when loaded."""
         if self.model.external:
             return
-        from stereo.errors import StereoError
         from stereo.models import canonical_name
         from stereo.models.checkpoint import recorded_model
         where = (f"models[{self.config.models.index(self.model)}].pretrain.checkpoint"
@@ -352,7 +282,6 @@ class Planner:
         model = plan.add(model)
         for ev in self.evaluations(model):
             plan.add(ev)
-        from orchestrator.planning.segments import add_segments
         add_segments(self, plan, model, sorted(set(self.fractions) | set(self.extra_fractions.get(model.key, ()))))
         return model
 
@@ -389,27 +318,6 @@ def model_planners(config: ExperimentConfig) -> list[Planner]:
     return [first] + [first.for_model(m) for m in config.models[1:]]
 
 
-def critical_path(plan: Plan, cost=None) -> dict[str, float]:
-    """For each node, the longest cost-weighted path from it to the end of the graph (its priority)."""
-    cost = cost or (lambda n: n.cost)
-    children: dict[str, list[str]] = {k: [] for k in plan.nodes}
-    for n in plan:
-        for d in n.deps:
-            if d in children:
-                children[d].append(n.key)
-    out: dict[str, float] = {}
-
-    def visit(key: str) -> float:
-        if key not in out:
-            out[key] = cost(plan.nodes[key]) + max((visit(c) for c in children[key]), default=0.0)
-        return out[key]
-
-    for key in plan.nodes:
-        visit(key)
-    return out
-
-
-
 def check_runnable(config: ExperimentConfig) -> None:
     """Checks that need the `stereo` library (model name, training options), done before anything is
     fingerprinted, stored or started, so that a typo fails in a second with the key and line at fault."""
@@ -420,8 +328,7 @@ def check_runnable(config: ExperimentConfig) -> None:
                 where = ("models", i, "name") if "models" in (config.raw or {}) else ("model", "name")
                 config.fail(where, f"unknown model {model.name!r}; known: {', '.join(sorted(list_models()))} "
                                    f"(or give target: package.module:callable)")
-    import dataclasses
-    from stereo.train import TrainConfig
+    from stereo.train import TrainConfig  # torch: only `rank`/`mix` before they start need it
     allowed = {f.name for f in dataclasses.fields(TrainConfig)}
     for kind, sched in config.schedules.items():
         unknown = sorted(set(sched.args) - allowed)
@@ -432,7 +339,6 @@ def check_runnable(config: ExperimentConfig) -> None:
 
 def check_results_writable(config: ExperimentConfig) -> None:
     """The results folder (store, run folders) must be creatable and writable before anything starts."""
-    import os
     folder = Path(config.results_dir).resolve()
     existing = folder
     while not existing.exists() and existing != existing.parent:

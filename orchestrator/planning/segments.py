@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Iterable, Sequence
 
-from orchestrator.planning.plan import Plan, PlanNode, content_key
+from orchestrator.planning.graph import Plan, PlanNode, content_key
 
 SEGMENT = "segment"
 SEGMENTED_KINDS = ("finetune", "mix")

@@ -7,6 +7,7 @@ report's single-dataset rows, Kendall's tau and the top-k agreement compare the 
 from __future__ import annotations
 
 from orchestrator.report.table import Cell, Row, Table, text_cell
+from orchestrator.results.budget import budget_figures, fidelity
 
 TOP_K = 3
 
@@ -25,8 +26,6 @@ def load_budget(store, exp) -> dict | None:
 
 def budget_summary(data) -> dict | None:
     """The figures of `rank --budget halving --json` ("budget" and "fidelity") from the report's data."""
-    from orchestrator.results.budget import budget_figures, fidelity
-
     b = data.budget
     if not b or not b["iters"]:
         return None

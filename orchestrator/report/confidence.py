@@ -1,122 +1,14 @@
-"""Bootstrap confidence for the ranking: how sure are the means, and could the ranks be swapped?
+"""Bootstrap confidence in the report: the single-dataset table's intervals and rank probabilities.
 
-Published tables give one number per benchmark; the per-image metrics in the store say how much of a
-difference is noise. Images are resampled per benchmark with one seeded generator, the same resample for every
-row (a paired bootstrap: all runs were scored on the same images, so their differences are what is resampled).
-Each replicate re-computes every row's benchmark means and their mean; the 2.5 / 97.5 percentiles give the
-95 % interval, and re-ranking each replicate gives each row the probability of keeping its rank. Rows without
-per-image metrics for a benchmark (imported, published numbers) keep their value in every replicate.
+The bootstrap itself (paired over benchmark images) is `orchestrator.stats`, which the budget strategies share.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
-
-from orchestrator.report.model import ResultRow
-
-
-@dataclass
-class Bootstrap:
-    """Intervals and rank probabilities of rows given in rank order (index i = rank i + 1)."""
-
-    n_boot: int
-    level: float
-    mean_interval: list[tuple[float, float] | None]
-    benchmark_interval: list[dict[str, tuple[float, float]]]
-    rank_probability: list[float]
-    beats_next: list[float]  # share of replicates where row i's mean is below row i+1's
-    baseline_interval: tuple[float, float] | None = None
-
-    def separable_from_next(self, i: int) -> bool:
-        """True when the data separate row i from row i+1 at the interval's level (last row: True)."""
-        if i >= len(self.beats_next):
-            return True
-        return self.beats_next[i] >= 1 - (1 - self.level) / 2
-
-
-def _replicates(rows: list[ResultRow], benchmark: str, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Replicate means of one benchmark (rows × n_boot) and which rows were resampled (bool per row)."""
-    out = np.empty((len(rows), counts.shape[0]))
-    resampled = np.zeros(len(rows), bool)
-    arrays = {i: np.asarray(r.per_image[benchmark], float) for i, r in enumerate(rows)
-              if r.per_image.get(benchmark) is not None and len(r.per_image[benchmark])}
-    if arrays:
-        idx = sorted(arrays)
-        m = np.stack([arrays[i] for i in idx])
-        finite = np.isfinite(m)
-        sums = np.where(finite, m, 0.0) @ counts.T
-        weights = finite.astype(float) @ counts.T
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[idx] = sums / weights
-        resampled[idx] = True
-    for i, r in enumerate(rows):
-        if not resampled[i]:
-            out[i] = r.value(benchmark) if r.value(benchmark) is not None else np.nan
-    return out, resampled
-
-
-def _image_count(rows: list[ResultRow], benchmark: str) -> int:
-    lengths = {len(r.per_image[benchmark]) for r in rows if r.per_image.get(benchmark) is not None}
-    lengths.discard(0)
-    if len(lengths) > 1:
-        raise ValueError(f"per-image metrics of {benchmark!r} are not aligned: lengths {sorted(lengths)}")
-    return lengths.pop() if lengths else 0
-
-
-def replicate_means(rows: list[ResultRow], benchmarks: list[str], *, n_boot: int = 1000, seed: int = 0,
-                    level: float = 0.95) -> tuple[np.ndarray, np.ndarray, list[dict[str, tuple[float, float]]]]:
-    """The paired bootstrap itself: each row's mean over `benchmarks` in every replicate (rows × n_boot), which
-    rows were resampled on every benchmark (bool per row), and each row's per-benchmark interval at `level`."""
-    total = np.zeros((len(rows), n_boot))
-    per_bench: list[dict[str, tuple[float, float]]] = [{} for _ in rows]
-    complete = np.ones(len(rows), bool)
-    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
-    for j, b in enumerate(benchmarks):
-        n = _image_count(rows, b)
-        rng = np.random.default_rng([seed, j])
-        counts = (rng.multinomial(n, np.full(n, 1.0 / n), size=n_boot).astype(float) if n
-                  else np.zeros((n_boot, 0)))
-        reps, resampled = _replicates(rows, b, counts)
-        complete &= resampled
-        for i in np.flatnonzero(resampled):
-            lo, hi = np.nanpercentile(reps[i], [lo_q, hi_q])
-            per_bench[i][b] = (float(lo), float(hi))
-        total += reps
-    total /= max(len(benchmarks), 1)
-    return total, complete, per_bench
-
-
-def bootstrap(rows: list[ResultRow], benchmarks: list[str], *, n_boot: int = 1000, seed: int = 0,
-              level: float = 0.95, baseline: ResultRow | None = None) -> Bootstrap:
-    """Bootstrap `rows` (in rank order) over their per-image metrics; `baseline` gets an interval only."""
-    everyone = rows + ([baseline] if baseline is not None else [])
-    total, complete, per_bench = replicate_means(everyone, benchmarks, n_boot=n_boot, seed=seed, level=level)
-    lo_q, hi_q = 100 * (1 - level) / 2, 100 * (1 + level) / 2
-    intervals: list[tuple[float, float] | None] = []
-    for i in range(len(everyone)):
-        if complete[i] and np.isfinite(total[i]).any():
-            lo, hi = np.nanpercentile(total[i], [lo_q, hi_q])
-            intervals.append((float(lo), float(hi)))
-        else:
-            intervals.append(None)
-    ranked = total[:len(rows)]
-    if len(rows):
-        order = np.argsort(np.where(np.isfinite(ranked), ranked, np.inf), axis=0, kind="stable")
-        ranks = np.empty_like(order)
-        np.put_along_axis(ranks, order, np.arange(len(rows))[:, None].repeat(n_boot, axis=1), axis=0)
-        rank_probability = (ranks == np.arange(len(rows))[:, None]).mean(axis=1).tolist()
-        beats_next = (ranked[:-1] < ranked[1:]).mean(axis=1).tolist()
-    else:
-        rank_probability, beats_next = [], []
-    return Bootstrap(n_boot=n_boot, level=level, mean_interval=intervals[:len(rows)],
-                     benchmark_interval=per_bench[:len(rows)], rank_probability=rank_probability,
-                     beats_next=beats_next, baseline_interval=intervals[len(rows)] if baseline is not None else None)
+from orchestrator.report.tables import pick_baseline, rank_rows
+from orchestrator.stats import Bootstrap, bootstrap, replicate_means  # noqa: F401  (the report's names for them)
 
 
 def single_table_bootstrap(data, *, n_boot: int = 1000, seed: int = 0) -> Bootstrap:
     """The bootstrap the single-dataset table shows: its ranked rows in table order, and its baseline."""
-    from orchestrator.report.tables import pick_baseline, rank_rows
-
     ranked = [s.row for s in rank_rows(data.of_kind("single"), data.benchmarks) if s.rank is not None]
     return bootstrap(ranked, data.benchmarks, n_boot=n_boot, seed=seed, baseline=pick_baseline(data))

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.report.table import Cell, Row, Table, text_cell
+from orchestrator.results.stored import headline
 
 
 @dataclass
@@ -47,7 +48,6 @@ def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None
     `models`, e.g. the fine-tunes a halving ranking stopped) and the rows' own evaluations. Empty when no
     training was evaluated before its end. Values are read by `metrics` (benchmark -> the configured headline
     metric; default: the one recorded)."""
-    from orchestrator.results.current import headline
     wanted = {r.node for r in rows if r.node} | set(models or ())
     links = [link for link in store.links(exp.id) if link.role == "segment"]
     specs = {n.key: n.spec for n in store.nodes([link.node_key for link in links])}

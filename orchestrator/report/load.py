@@ -13,8 +13,14 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow
+from orchestrator.report.budget_table import load_budget
+from orchestrator.report.curves import load_curves
+from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow, RowGroup
 from orchestrator.report.render import ReportError
+from orchestrator.results.stored import image_values
+from orchestrator.store import Node, Prediction as StoredPrediction
+from stereo.datasets import build_dataset
+from stereo.errors import StereoError
 
 ROW_ROLES = ("baseline", "single", "mix", "custom")
 
@@ -107,23 +113,6 @@ def _imported(store) -> list[ResultRow]:
             for r in store.imported()]
 
 
-def image_values(store, metric_of: dict[int, str]) -> dict[int, dict[str, float]]:
-    """{evaluation id: {image: value of its metric (NaN where unscored)}} for `metric_of` {evaluation id: metric}."""
-    from orchestrator.store import ImageMetric
-
-    values: dict[int, dict[str, float]] = {i: {} for i in metric_of}
-    ids = list(metric_of)
-    with store.session() as s:
-        for start in range(0, len(ids), 500):
-            chunk = ids[start:start + 500]
-            q = select(ImageMetric.evaluation_id, ImageMetric.image, ImageMetric.metrics).where(
-                ImageMetric.evaluation_id.in_(chunk))
-            for eid, image, metrics in s.execute(q):
-                v = (metrics or {}).get(metric_of[eid])
-                values[eid][image] = float(v) if v is not None else np.nan
-    return values
-
-
 def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single")) -> None:
     """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark."""
     wanted = {i: (row, ev) for i, (row, ev) in evaluations.items() if row.kind in roles}
@@ -140,8 +129,6 @@ def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "s
 
 def _predictions(store, data: ReportData, evaluations: dict) -> None:
     """Prediction files of the experiment's evaluations, and the left images of the benchmark samples."""
-    from orchestrator.store import Node, Prediction as StoredPrediction
-
     ids = list(evaluations)
     found = []
     with store.session() as s:
@@ -168,9 +155,6 @@ def _predictions(store, data: ReportData, evaluations: dict) -> None:
 def _left_images(data: ReportData, specs: dict[str, Any]) -> None:
     """Best effort: the left image of each predicted benchmark sample, from the evaluation's dataset spec.
     A benchmark whose root is gone keeps its predictions; the figure then shows no left image."""
-    from stereo.datasets import build_dataset
-    from stereo.errors import StereoError
-
     for benchmark, spec in specs.items():
         ds = (spec or {}).get("dataset") or {}
         if not ds.get("format") or not ds.get("root"):
@@ -234,8 +218,6 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
         else:
             data.model_runs += _rows(store, other, bench, roles=("baseline", "mix"))[0]
     _groups(data)
-    from orchestrator.report.budget_table import load_budget
-    from orchestrator.report.curves import load_curves
     data.budget = load_budget(store, exp)
     data.curves = load_curves(store, exp, bench, rows, set((data.budget or {}).get("finetunes", {}).values()),
                               data.metrics)
@@ -249,8 +231,6 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
 def _groups(data: ReportData) -> None:
     """Generic tables: single runs grouped by their dataset's `group` metadata (e.g. pseudo-stereo sources),
     and the custom runs (e.g. labelled + pseudo combinations)."""
-    from orchestrator.report.model import RowGroup
-
     by_group: dict[str, list[ResultRow]] = {}
     for r in data.rows:
         info = data.dataset(r.datasets[0]) if r.kind == "single" and r.datasets else None

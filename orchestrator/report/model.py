@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from orchestrator.stats import finite
+
 #: Short column labels of the paper for the four benchmarks; other benchmark ids are shown as they are.
 BENCHMARK_LABELS = {"kitti12": "K12", "kitti15": "K15", "middlebury": "Midd", "eth3d": "E3D"}
 
@@ -41,11 +43,7 @@ class ResultRow:
 
     def value(self, benchmark: str) -> float | None:
         """The unrounded metric, or None when missing or not finite."""
-        v = self.metrics.get(benchmark)
-        if v is None:
-            return None
-        v = float(v)
-        return v if np.isfinite(v) else None
+        return finite(self.metrics.get(benchmark))
 
     def mean(self, benchmarks: list[str]) -> float | None:
         """Mean over `benchmarks` of the unrounded values; None unless every benchmark has a value."""

@@ -2,9 +2,9 @@
 
 `rank --budget halving` trains every dataset to the first rung (a fraction of the fine-tune schedule; the
 configured `evaluation.at` fractions below 1, else 1/eta² and 1/eta), evaluates each, and stops the datasets
-whose mean error is, with paired bootstrap confidence over the benchmark images (the report's `--ci`
-machinery), worse than the K-th best, K = max(keep, ceil(alive / eta)); a difference within the interval is a
-tie and keeps the dataset. The rest continue to the next rung, and the last survivors to the full schedule.
+whose mean error is, with paired bootstrap confidence over the benchmark images (`orchestrator.stats`, as
+the report's `--ci`), worse than the K-th best, K = max(keep, ceil(alive / eta)); a difference within the
+interval is a tie and keeps the dataset. The rest continue to the next rung, and the last survivors to the full schedule.
 A stopped dataset keeps its last evaluations and ranks below every dataset that ran further, in the order of
 its last mean, marked with the fraction it reached. Segments are keyed by (model key, iteration), so a later
 `rank --budget full` continues each stopped run from where it paused and costs only the remaining iterations.
@@ -14,13 +14,19 @@ store, Kendall's tau and the top-k agreement say how far the budget ranking is f
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from orchestrator.results.ranking import Candidate, rank
+from orchestrator.planning.plan import check_runnable
 from orchestrator.planning.segments import SEGMENT, evaluations_of, segment_iterations, segment_key, subplan
+from orchestrator.results.ranking import Candidate, rank
+from orchestrator.results.stored import headline, image_values, measured_candidates
+from orchestrator.running.scheduler import execute, reset_nodes, summarize
+from orchestrator.stats import finite, replicate_means
+from orchestrator.store import DONE
 
 STRATEGIES = ("full", "halving")
 
@@ -41,6 +47,10 @@ class Standing:
     @property
     def fraction(self) -> float:
         return self.iteration / self.iters
+
+    def value(self, benchmark: str) -> float | None:
+        """The metric on `benchmark`, or None when missing or not finite (what the bootstrap reads)."""
+        return finite(self.metrics.get(benchmark))
 
     def mean(self, benchmarks: Sequence[str]) -> float | None:
         values = [self.metrics.get(b) for b in benchmarks]
@@ -69,17 +79,12 @@ def halving_step(standings: Sequence[Standing], benchmarks: Sequence[str], *, ke
     """The datasets to stop at this rung: those whose mean is worse than the K-th best's with confidence `level`
     (the paired bootstrap difference's lower bound is above zero). Datasets without per-image metrics on every
     benchmark cannot be shown worse and are kept."""
-    from orchestrator.report.confidence import replicate_means
-    from orchestrator.report.model import ResultRow
-
     scored = sorted((s for s in standings if s.mean(benchmarks) is not None),
                     key=lambda s: (s.mean(benchmarks), s.dataset))
     k = keep_count(len(scored), keep, eta)
     if len(scored) <= k:
         return []
-    rows = [ResultRow(name=s.dataset, kind="single", metrics=dict(s.metrics), per_image=dict(s.per_image))
-            for s in scored]
-    total, complete, _ = replicate_means(rows, list(benchmarks), n_boot=n_boot, seed=seed, level=level)
+    total, complete, _ = replicate_means(scored, list(benchmarks), n_boot=n_boot, seed=seed, level=level)
     ref = k - 1
     stopped = []
     for i in range(k, len(scored)):
@@ -139,9 +144,6 @@ def fidelity(order: Sequence[str], reference: Sequence[str], k: int) -> dict:
 def read_standing(store, config, dataset, trained_key: str, iteration: int, iters: int) -> Standing:
     """The stored evaluations of `trained_key` (a segment or a model node) under the configured protocol, with
     their per-image headline values; `error` says what is missing or failed."""
-    from orchestrator.report.load import image_values
-    from orchestrator.store import DONE
-
     benchmarks = [b.benchmark for b in config.benchmarks]
     out = Standing(dataset=dataset.name, label=dataset.label, node=trained_key, iteration=iteration, iters=iters)
     row = next(iter(store.nodes([trained_key])), None)
@@ -150,7 +152,6 @@ def read_standing(store, config, dataset, trained_key: str, iteration: int, iter
         out.error = f"fine-tune {row.state if row else 'not planned'} at iteration {iteration}" + \
             (f": {reason}" if reason else "")
         return out
-    from orchestrator.results.current import headline
     metric = {b.benchmark: b.metric for b in config.benchmarks}   # the configured metric, read from the stored ones
     evs = {e.benchmark: e for e in store.evaluations(model_keys=[trained_key])
            if e.protocol.split("+")[0] == config.protocol and e.benchmark in benchmarks}
@@ -170,8 +171,6 @@ def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -
     """{fine-tune key: fractions of its segments already done} (a halving run's pauses): planning each
     fine-tune's own pauses again lets a full run continue it instead of starting over, and trains no
     segment that was never asked for."""
-    from orchestrator.store import DONE
-
     by_key = {node.key: node for node in singles.values()}
     out: dict[str, set[float]] = {}
     for row in store.nodes(experiment_id=experiment_id):
@@ -183,7 +182,6 @@ def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -
 
 def full_order(store, config, planner, singles) -> list[str] | None:
     """The full-budget ranking's order when every fine-tune and its evaluations are in the store, else None."""
-    from orchestrator.results.ranking import measured_candidates
     entries, failures = rank(measured_candidates(store, config, planner, singles),
                              [b.benchmark for b in config.benchmarks])
     return None if failures else [e["dataset"] for e in entries]
@@ -196,9 +194,6 @@ def run_halving(config, store, experiment_id: int, planned, *, keep: int = 3, et
                 level: float = 0.95, executor=None) -> tuple[int, dict]:
     """Successive halving over the rank plan `planned` (planned with the rungs' fractions); returns
     (exit code, {"entries", "failures", "budget", "rungs", "fidelity"})."""
-    from orchestrator.planning.plan import check_runnable
-    from orchestrator.running.scheduler import execute, reset_nodes, summarize
-
     planner, plan, base, singles = planned
     benchmarks = [b.benchmark for b in config.benchmarks]
     sched = config.schedule("finetune")
@@ -241,7 +236,6 @@ def run_halving(config, store, experiment_id: int, planned, *, keep: int = 3, et
                       "failed": sorted(broken)})
         alive = [ds for ds in alive if ds.name not in stopped and ds.name not in broken]
         if display and stopped:
-            import sys
             print(f"halving at {n}/{iters} iterations: stopped {', '.join(stopped)}; "
                   f"{len(alive)} continue", file=sys.stderr)
     keys = []

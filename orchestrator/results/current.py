@@ -10,12 +10,15 @@ why the latest one is not); the mixes are those planned from the ranking snapsho
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from typing import Any
 
 from orchestrator.config import ConfigError, ExperimentConfig
 from orchestrator.planning.plan import Plan, Planner, PlanNode
 from orchestrator.results.ranking import Candidate, mean_of
+from orchestrator.results.stored import headline, measured_candidates
+from stereo.errors import StereoError
 
 
 def scored_protocol(planner: Planner, benchmark) -> str:
@@ -55,14 +58,6 @@ def basis_problem(stored: dict | None, wanted: dict) -> str | None:
     if changed:
         problems.append(f"the fine-tunes of {', '.join(changed)} are not the current configuration's")
     return "; ".join(problems) or None
-
-
-def headline(evaluation, metric: str) -> float | None:
-    """An evaluation's value of `metric`, read from its stored metrics (the recorded headline as a fallback)."""
-    value = (evaluation.metrics or {}).get(metric)
-    if value is None and metric == evaluation.metric:
-        value = evaluation.value
-    return value
 
 
 @dataclass
@@ -108,7 +103,6 @@ class CurrentResults:
 
     def candidates(self) -> list[Candidate]:
         """Each training dataset's single run: its headline values, or why it has none."""
-        from orchestrator.results.ranking import measured_candidates
         return measured_candidates(self.store, self.config, self.planner, self.singles)
 
     def model_rows(self) -> list[dict]:
@@ -202,8 +196,6 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
 def current_results_here(store, config: ExperimentConfig, experiment_id: int, command: str) -> CurrentResults | None:
     """`current_results`, or None with a warning on stderr when the configuration's data cannot be read on this
     machine (a report or export from the store alone then shows every result the experiment links)."""
-    import sys
-    from stereo.errors import StereoError
     try:
         return current_results(store, config, experiment_id)
     except StereoError as exc:

@@ -35,6 +35,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from stereo.datasets.families.decoders import DECODERS
 from stereo.errors import EvaluationError, StereoError, TrainingError
 from stereo.io import write_pfm
 
@@ -127,7 +128,6 @@ def _plain(path: Path, what: str) -> str:
 
 def _named_encoding(ds) -> tuple[str, float] | None:
     """(decoder, scale) that reads this dataset's GT files as its loader does, or None (GT must be converted)."""
-    from stereo.datasets.families.decoders import DECODERS
     fid = ds.family.id
     if fid in ("kitti12", "kitti15"):
         return "kitti", 256.0
@@ -149,7 +149,6 @@ def _named_encoding(ds) -> tuple[str, float] | None:
 
 def _encoding_reproduces(ds, decoder: str, scale: float) -> bool:
     """Check on the first sample that `decoder(disp file) / scale` gives the loader's GT where it has GT."""
-    from stereo.datasets.families.decoders import DECODERS
     sample, files = ds[0], ds.files[0]
     if files.disp is None:
         return False
@@ -167,7 +166,6 @@ def _encoding_reproduces(ds, decoder: str, scale: float) -> bool:
 def write_train_list(dataset, out_dir: Path, *, iters: int, seed: int, init: Path | None,
                      progress=None) -> tuple[Path, Path]:
     """Write `train_list.txt` and its sidecar `train_list.json` for `dataset` (plain or mixed) into out_dir."""
-    from stereo.datasets.families.decoders import DECODERS
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     lines, groups = [], []

@@ -19,9 +19,13 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
-from stereo.errors import StereoError, TrainingError
-
 from orchestrator.running.executors.base import RESULT_FILE, TASK_FILE, write_json_atomic
+from orchestrator.running.external import run_external_predictions, run_external_training
+from stereo import pseudo
+from stereo.datasets import build_dataset
+from stereo.datasets.mixing import concat
+from stereo.errors import StereoError, TrainingError
+from stereo.tracking import log_evaluation
 
 HANDLERS: dict[str, Callable[[dict, Path], dict]] = {}
 ATTEMPTS_FILE = "attempts.jsonl"
@@ -57,7 +61,6 @@ def _input(spec: dict, key: str | None) -> dict:
 
 def build_dataset_from_spec(ds: dict, spec: dict | None = None):
     """A `StereoDataset` from a dataset spec (a synthesised source reads its synth node's output folder)."""
-    from stereo.datasets import build_dataset
     options = dict(ds.get("options") or {})
     if options.get("split"):
         options["split"] = Path(options["split"])
@@ -72,7 +75,6 @@ def _training_dataset(spec: dict):
     datasets = [build_dataset_from_spec(d, spec) for d in spec["datasets"]]
     if len(datasets) == 1:
         return datasets[0]
-    from stereo.datasets.mixing import concat
     return concat(datasets)
 
 
@@ -136,7 +138,6 @@ def train_node(spec: dict, run_dir: Path) -> dict:
     dataset = _training_dataset(spec)
     schedule = dict(spec["schedule"])
     if model.get("train_command"):
-        from orchestrator.running.external import run_external_training
         checkpoint = run_external_training(model, dataset, Path(init) if init else None, int(schedule["iters"]),
                                            run_dir, seed=int(spec.get("seed", 0)))
         return {"checkpoint": str(checkpoint), "iters": int(schedule["iters"]), "external": True}
@@ -172,7 +173,6 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
     dataset = build_dataset_from_spec(spec["dataset"], spec)
     save = run_dir / "predictions" if spec.get("save_predictions") else None
     if model_spec.get("predict_command"):
-        from orchestrator.running.external import run_external_predictions
         pred_dir = run_dir / "external_predictions"
         checkpoint = trained.get("checkpoint")
         run_external_predictions(model_spec, Path(checkpoint) if checkpoint else None, dataset, pred_dir)
@@ -198,7 +198,6 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
         out["predictions"] = {im["name"]: str(save / f"{im['name']}.pfm") for im in out["images"]}
     mlflow = (spec.get("tracking") or {}).get("mlflow")
     if mlflow:   # the scores join the MLflow run of the model they belong to
-        from stereo.tracking import log_evaluation
         log_evaluation(mlflow, spec["model_node"], spec["benchmark"], out.get("mean") or {})
     return {"evaluation": out}
 
@@ -206,7 +205,6 @@ def evaluate_node(spec: dict, run_dir: Path) -> dict:
 @handles("synth")
 def synth_node(spec: dict, run_dir: Path) -> dict:
     """Write a pseudo-stereo source with `stereo.pseudo.synthesize`; its output folder is the dataset root."""
-    from stereo import pseudo
     synthesize = getattr(pseudo, "synthesize", None)
     if synthesize is None:
         raise StereoError("stereo.pseudo.synthesize is not available in this installation")

@@ -10,27 +10,27 @@ its dependents wait; a job that vanished (killed, its fork server dead, a lost S
 last checkpoint up to `max_attempts` times. Ctrl-C stops the children, marks their nodes interrupted and leaves
 the store consistent.
 
-Why a change log: the loop keeps the plan's states in memory and asks the store only for the changes numbered
-after the last it saw (`Store.changes_since`), at most every `store_poll_seconds`; its own claims and records
-update the memory directly. A waiting orchestrator thus costs a shared server one small query per poll.
+Beside it: `states` (what this orchestrator knows of the plan's node states, from the store's change log;
+`--rerun`'s reset) and `display` (what a run shows on the terminal). The entry points `open_store`,
+`register_experiment`, `execute` and `summarize` close this module.
 """
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import signal
 import socket
 import sys
 import threading
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from orchestrator.planning.plan import Plan, PlanNode, check_runnable, code_version, critical_path
+from orchestrator.running.display import Display, format_seconds, last_log_record  # noqa: F401  (also named here)
+from orchestrator.running.executors import create_executor
 from orchestrator.running.executors.base import Executor, Job, JobState, Task, read_result
-from orchestrator.planning.plan import Plan, PlanNode, code_version, critical_path
+from orchestrator.running.states import StateView, new_owner, reset_nodes  # noqa: F401  (also named here)
 from orchestrator.secrets import mask_url
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store, StoreUnavailable
 from stereo.errors import StereoError
@@ -48,163 +48,6 @@ class RunReport:
     @property
     def exit_code(self) -> int:
         return 0 if not self.failed and not self.blocked else 1
-
-
-def new_owner() -> str:
-    """A lease owner: a random token (unique across hosts, containers and PID namespaces)."""
-    return uuid.uuid4().hex
-
-
-GAP_SECONDS = 60.0   # how long a missing change number is asked for again (a PostgreSQL transaction still open)
-
-
-class StateView:
-    """The plan's node states as this orchestrator last saw them: {key: [state, lease_owner, lease_expires]},
-    filled once, then kept current from the store's change log (and from our own writes)."""
-
-    def __init__(self, store: Store, keys: list[str]):
-        self.store = store
-        self.seq = store.last_change()           # first the position, then the look: nothing falls between
-        self.rows = {k: list(v) for k, v in store.lease_states(keys).items()}
-        self.applied: dict[str, int] = {}
-        self.gaps: dict[int, float] = {}
-        self.version = 0                         # bumped on every change (the loop re-plans only then)
-
-    def set(self, key: str, state: str, owner: str | None, expires: float | None, seq: int | None = None) -> None:
-        if key not in self.rows:
-            return
-        if seq is not None:
-            if seq <= self.applied.get(key, 0):
-                return
-            self.applied[key] = seq
-        self.rows[key] = [state, owner, expires]
-        self.version += 1
-
-    def refresh(self) -> None:
-        """Apply the changes numbered after the last one seen (and any gaps that have been filled since)."""
-        now = time.monotonic()
-        self.gaps = {g: t for g, t in self.gaps.items() if now - t < GAP_SECONDS}
-        changes = self.store.changes_since(self.seq, sorted(self.gaps))
-        for seq, key, state, owner, expires in changes:
-            self.gaps.pop(seq, None)
-            if seq > self.seq:
-                self.gaps.update({g: now for g in range(self.seq + 1, seq)})
-                self.seq = seq
-            self.set(key, state, owner, expires, seq)
-
-    def recheck(self, keys: list[str]) -> None:
-        """Read the leases of `keys` again (another owner's heartbeats are not in the change log)."""
-        for key, (state, owner, expires) in self.store.lease_states(keys).items():
-            if self.rows.get(key) != [state, owner, expires]:
-                self.rows[key] = [state, owner, expires]
-                self.version += 1
-
-    def state(self, key: str) -> str:
-        return self.rows[key][0]
-
-
-def reset_nodes(store: Store, plan: Plan, patterns: Iterable[str], runs_dir: Path) -> list[str]:
-    """`--rerun`: the nodes matching each pattern (key prefix, name, kind or label) and everything that depends
-    on them go back to pending with their run folders removed. Returns the keys reset."""
-    chosen: set[str] = set()
-    for pattern in patterns:
-        found = plan.select(pattern)
-        if not found:
-            raise StereoError(f"--rerun {pattern!r} matches no node of this plan (give a key prefix, a node name "
-                              f"such as finetune:FSD, a kind such as evaluate, or a row label)")
-        chosen.update(n.key for n in found)
-    keys = sorted(plan.descendants(chosen))
-    busy = [n.name for n in store.nodes(keys) if n.state == RUNNING]
-    if busy:
-        raise StereoError(f"--rerun: {', '.join(busy)} is running now; stop it first")
-    store.reset(keys)
-    for key in keys:
-        shutil.rmtree(runs_dir / key, ignore_errors=True)
-    return keys
-
-
-class Display:
-    """Live progress on stderr: an overall bar and one line per running node (iteration, loss, it/s, ETA from
-    the run's log.jsonl); plain event lines when stderr is not a terminal."""
-
-    def __init__(self, total: int, enabled: bool = True):
-        self.enabled = enabled
-        self.total = total
-        self._bars: dict[str, object] = {}
-        self._overall = None
-        self._last = 0.0
-        self.tty = enabled and sys.stderr.isatty()
-        if self.tty:
-            from orchestrator.cli.common import progress
-            self._overall = progress(total=total, desc="nodes", unit="node", position=0, leave=True, disable=False)
-
-    def event(self, text: str) -> None:
-        if not self.enabled:
-            return
-        if self.tty:
-            from tqdm import tqdm
-            tqdm.write(text, file=sys.stderr)
-        else:
-            print(text, file=sys.stderr, flush=True)
-
-    def update(self, done: int, running: dict[str, tuple[PlanNode, Path]], force: bool = False) -> None:
-        if not self.tty:
-            return
-        now = time.monotonic()
-        if not force and now - self._last < 0.5:
-            return
-        self._last = now
-        self._overall.n = done
-        self._overall.refresh()
-        from orchestrator.cli.common import progress
-        for key in [k for k in self._bars if k not in running]:
-            self._bars.pop(key).close()
-        for i, (key, (node, run_dir)) in enumerate(running.items()):
-            bar = self._bars.get(key)
-            total = int(node.spec.get("schedule", {}).get("iters", 0)) or None
-            if bar is None:
-                bar = self._bars[key] = progress(total=total, desc=node.name, position=i + 1, leave=False,
-                                                 disable=False, bar_format="{desc} {bar:20} {n_fmt}/{total_fmt} "
-                                                                           "{postfix}")
-            rec = last_log_record(run_dir)
-            if rec:
-                bar.n = int(rec.get("iter", 0))
-                parts = [f"loss {rec['loss']:.3f}" if isinstance(rec.get("loss"), (int, float)) else "",
-                         f"{rec['it_s']:.2f} it/s" if isinstance(rec.get("it_s"), (int, float)) else "",
-                         f"ETA {format_seconds(rec['eta_s'])}" if isinstance(rec.get("eta_s"), (int, float)) else ""]
-                bar.set_postfix_str("  ".join(p for p in parts if p), refresh=False)
-            bar.refresh()
-
-    def close(self) -> None:
-        for bar in self._bars.values():
-            bar.close()
-        self._bars.clear()
-        if self._overall is not None:
-            self._overall.close()
-
-
-def format_seconds(s: float) -> str:
-    s = int(max(0, s))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
-
-
-def last_log_record(run_dir: Path) -> dict | None:
-    """The last complete line of a run's log.jsonl (iter, loss, it_s, eta_s), or None."""
-    path = Path(run_dir) / "log.jsonl"
-    try:
-        with open(path, "rb") as fh:
-            fh.seek(0, os.SEEK_END)
-            size = fh.tell()
-            fh.seek(max(0, size - 4096))
-            lines = fh.read().decode(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in reversed(lines):
-        try:
-            return json.loads(line)
-        except ValueError:
-            continue
-    return None
 
 
 def evaluation_record(node: PlanNode | dict, outputs: dict) -> dict:
@@ -562,7 +405,6 @@ class _Finished(Job):
 
 
 def _main_thread() -> bool:
-    import threading
     return threading.current_thread() is threading.main_thread()
 
 
@@ -590,8 +432,6 @@ def register_experiment(store: Store, config) -> int:
 def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_failed: bool = False,
             rerun: Iterable[str] = (), display: bool = True, executor: Executor | None = None) -> RunReport:
     """Store the plan's nodes, apply `--rerun`, and run what is not done yet."""
-    from orchestrator.running.executors import create_executor
-    from orchestrator.planning.plan import check_runnable
     states = store.states(list(plan.nodes))
     if rerun or any(states.get(k) != DONE for k in plan.nodes):
         check_runnable(config)  # the model, training options and protocol, before anything is stored or started

@@ -9,166 +9,30 @@ the trainer always continues from there. The newest Slurm job id of a node is ke
 so an orchestrator started again while jobs run re-attaches to them instead of submitting twice.
 `orchestrate cancel` leaves `RUN_DIR/cancel_requested` before cancelling: a running orchestrator then stops
 like on Ctrl-C instead of resubmitting.
+
+This module submits and re-attaches; `slurm_setup` checks the `executor.slurm` options and the store's file
+system before anything is submitted; `slurm_accounting` asks squeue/sacct what became of the jobs.
 """
 from __future__ import annotations
 
 import os
-import re
-import shutil
 import subprocess
 import time
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Mapping
 
 from orchestrator.running.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result, write_json_atomic
+from orchestrator.running.executors.slurm_accounting import (  # noqa: F401  (LOST_AFTER_S, node_slurm_states: also here)
+    CANCEL_FILE, FINISHED_OK, JOB_ID_FILE, LOST_AFTER_S, PENDING_STATES, REQUEUE_STATES, RUNNING_STATES, StateCache,
+    newest_job_id, node_slurm_states, read_job_id, sacct_state, slurm_available, slurm_log_tail, slurm_logs, vanished)
+from orchestrator.running.executors.slurm_setup import (  # noqa: F401  (SLURM_OPTIONS, filesystem_type: also here)
+    SLURM_OPTIONS, _sbatch_pairs, check_options, filesystem_type, refuse_sqlite_on_network_fs)
 from stereo.errors import StereoError
 
-#: Keys of the `executor.slurm` block, with what they mean (for validation and --help).
-SLURM_OPTIONS = {
-    "partition": "partition for trainings",
-    "eval_partition": "partition for evaluations and other single-GPU nodes (default: partition)",
-    "account": "account to charge",
-    "qos": "quality of service",
-    "gpus": "GPUs per node of a training job (DDP, one task per GPU); evaluations take eval_gpus",
-    "eval_gpus": "GPUs per evaluation job (default 1 when gpus > 0, else 0)",
-    "nodes": "nodes per training job",
-    "cpus_per_gpu": "CPUs per GPU (per task; default 4)",
-    "cpus_per_task": "CPUs per task when the job has no GPU (default 1)",
-    "mem": "memory per node, e.g. 64G",
-    "time": "time limit per training job in minutes (or D-HH:MM:SS; default 24 h)",
-    "eval_time": "time limit of evaluation jobs (default: time, else 4 h)",
-    "constraint": "node features, e.g. a100",
-    "sbatch": "extra #SBATCH lines, e.g. ['--exclusive', '--mail-type=FAIL']",
-    "setup": "shell lines run before the job (module load ..., source venv/bin/activate)",
-    "folder": "where submitit keeps job scripts and Slurm logs (default RESULTS/slurm)",
-    "max_requeue": "how often a preempted, timed-out or cancelled job is submitted again (default 3)",
-    "signal_delay_s": "seconds before the time limit at which Slurm signals the job to checkpoint (default 120)",
-    "max_jobs": "most jobs this orchestrator keeps submitted at once (default 256)",
-    "poll_s": "seconds between two queries of squeue/sacct (default 2; one query covers every job)",
-}
-
 TRAINING_KINDS = ("pretrain", "finetune", "mix", "segment")  # a segment: a training paused at an iteration
-JOB_ID_FILE = "slurm_job_id"          # newest Slurm job id of the node (re-attach, status, cancel)
-CANCEL_FILE = "cancel_requested"      # left by `orchestrate cancel`: do not resubmit, stop the orchestrator
 TASK_ENV_FILE = "slurm_task_{rank}.json"  # what each Slurm task of a job saw (ranks, GPUs, host)
-FINISHED_OK = {"COMPLETED"}
-REQUEUE_STATES = {"PREEMPTED", "TIMEOUT", "CANCELLED", "NODE_FAIL", "BOOT_FAIL", "DEADLINE"}
-RUNNING_STATES = {"RUNNING", "COMPLETING", "STAGE_OUT", "SUSPENDED", "SIGNALING"}
-PENDING_STATES = {"PENDING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "RESIZING", "CONFIGURING", "STOPPED",
-                  "RESV_DEL_HOLD"}
-LOST_AFTER_S = 600.0                  # a job neither squeue nor sacct has ever known for this long is lost
-VANISHED_AFTER_POLLS = 5              # a job Slurm knew that then neither squeue nor sacct knows: lost after
-VANISHED_MIN_S = 30.0                 # this many polls, and at least this many seconds (accounting hiccups)
-
-
-def vanished(seen: bool, submitted: float, unknown_since: float | None, now: float, poll_s: float) -> bool:
-    """Whether a job Slurm does not know (any more) counts as lost: one it has reported before after a few
-    polls without a trace, one it never reported only after LOST_AFTER_S (accounting may lag behind sbatch)."""
-    if unknown_since is None:
-        return False
-    if seen:
-        return now - unknown_since >= max(VANISHED_AFTER_POLLS * poll_s, VANISHED_MIN_S)
-    return now - submitted > LOST_AFTER_S
-
-
 class CancelRequested(KeyboardInterrupt):
     """`orchestrate cancel` cancelled this orchestrator's jobs: stop as on Ctrl-C (nodes interrupted)."""
-
-
-def _minutes(value, key: str) -> int:
-    """A Slurm time limit as minutes: an int, or 'MM', 'HH:MM:SS', 'D-HH:MM:SS'."""
-    if isinstance(value, bool):
-        raise StereoError(f"executor.slurm.{key}: {value!r} is not a time limit (minutes or D-HH:MM:SS)")
-    if isinstance(value, (int, float)) and value > 0:
-        return max(1, int(round(value)))
-    text = str(value).strip()
-    if text.isdigit() and int(text) > 0:
-        return int(text)
-    m = re.fullmatch(r"(?:(\d+)-)?(?:(\d+):)?(\d+):(\d+)", text)
-    if m:
-        days, hours, mins, secs = (int(g) if g else 0 for g in m.groups())
-        total = days * 1440 + hours * 60 + mins + (1 if secs else 0)
-        if total > 0:
-            return total
-    raise StereoError(f"executor.slurm.{key}: {value!r} is not a time limit (minutes or D-HH:MM:SS)")
-
-
-def check_options(options: Mapping[str, Any]) -> dict:
-    """Validate the `executor.slurm` block: unknown keys and wrong types are configuration errors."""
-    if not isinstance(options, Mapping):
-        raise StereoError(f"executor.slurm: must be a mapping, got {options!r}")
-    unknown = sorted(set(options) - set(SLURM_OPTIONS))
-    if unknown:
-        raise StereoError(f"executor.slurm: unknown key(s) {', '.join(unknown)}; known: {', '.join(SLURM_OPTIONS)}")
-    out = dict(options)
-    for key in ("gpus", "eval_gpus", "nodes", "cpus_per_gpu", "cpus_per_task", "max_requeue", "signal_delay_s",
-                "max_jobs"):
-        if key in out and (isinstance(out[key], bool) or not isinstance(out[key], int) or out[key] < 0):
-            raise StereoError(f"executor.slurm.{key}: must be a non-negative integer, got {out[key]!r}")
-    for key in ("nodes", "max_jobs", "cpus_per_gpu", "cpus_per_task"):
-        if out.get(key) == 0:
-            raise StereoError(f"executor.slurm.{key}: must be at least 1")
-    for key in ("partition", "eval_partition", "account", "qos", "constraint", "folder"):
-        if key in out and not isinstance(out[key], str):
-            raise StereoError(f"executor.slurm.{key}: must be a string, got {out[key]!r}")
-    if "mem" in out and not isinstance(out["mem"], (str, int)):
-        raise StereoError(f"executor.slurm.mem: must be like 64G, got {out['mem']!r}")
-    if "poll_s" in out and (isinstance(out["poll_s"], bool) or not isinstance(out["poll_s"], (int, float))
-                            or out["poll_s"] <= 0):
-        raise StereoError(f"executor.slurm.poll_s: must be a positive number, got {out['poll_s']!r}")
-    for key in ("sbatch", "setup"):
-        if key in out:
-            if isinstance(out[key], str):
-                out[key] = [out[key]]
-            if not isinstance(out[key], list) or not all(isinstance(x, str) for x in out[key]):
-                raise StereoError(f"executor.slurm.{key}: must be a list of strings")
-    if "sbatch" in out:
-        _sbatch_pairs(out["sbatch"])
-    for key in ("time", "eval_time"):
-        if key in out:
-            out[key] = _minutes(out[key], key)
-    return out
-
-
-def _sbatch_pairs(lines: list[str]) -> dict:
-    """['--exclusive', '--mail-type=FAIL', '#SBATCH --foo=1'] → submitit's additional parameters."""
-    extra = {}
-    for line in lines:
-        text = line.strip()
-        text = text[len("#SBATCH"):].strip() if text.startswith("#SBATCH") else text
-        text = text.lstrip("-")
-        key, sep, value = text.partition("=")
-        if not sep and " " in key:  # '--mail-type FAIL'
-            key, _, value = key.partition(" ")
-        key, value = key.strip(), value.strip()
-        if not key or " " in key:
-            raise StereoError(f"executor.slurm.sbatch: cannot read {line!r} (write it as --name=value)")
-        extra[key.replace("-", "_")] = value
-    return extra
-
-
-def slurm_available() -> bool:
-    return shutil.which("sbatch") is not None
-
-
-def is_slurm_job_id(job_id: str | None) -> bool:
-    """Slurm ids are numbers (arrays: 12_3); the local executor's are `local:HOST:PID`."""
-    return bool(job_id) and re.fullmatch(r"\d+(_\d+)?", str(job_id)) is not None
-
-
-def read_job_id(run_dir: Path) -> str | None:
-    """The newest Slurm job id written into a run folder, or None."""
-    try:
-        text = (Path(run_dir) / JOB_ID_FILE).read_text().strip()
-    except OSError:
-        return None
-    return text if is_slurm_job_id(text) else None
-
-
-def newest_job_id(run_dir: Path | None, stored: str | None) -> str | None:
-    """The job to look at for a node: the run folder's newest id (resubmissions) before the store's."""
-    found = read_job_id(run_dir) if run_dir else None
-    return found or (stored if is_slurm_job_id(stored) else None)
 
 
 class NodeRunner:
@@ -188,7 +52,7 @@ class NodeRunner:
         if self.distributed and env.num_tasks > 1:
             submitit.helpers.TorchDistributedEnvironment().export(set_cuda_visible_devices=False, overwrite=True)
         self._record_environment(env)
-        from orchestrator.running import jobs
+        from orchestrator.running import jobs  # the job's code (the stereo library, cv2) loads where it runs
 
         return jobs.main([self.run_dir])
 
@@ -206,84 +70,6 @@ class NodeRunner:
         import submitit
 
         return submitit.helpers.DelayedSubmission(NodeRunner(self.run_dir, self.distributed))
-
-
-def _run(cmd: list[str]) -> str:
-    try:
-        return subprocess.run(cmd, capture_output=True, text=True, timeout=60).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        return ""
-
-
-def query_states(job_ids: Iterable[str]) -> dict[str, str]:
-    """{job id: Slurm state} in two commands for any number of jobs: squeue (it knows pending jobs that sacct
-    may not have recorded yet), then sacct for the rest. Unknown ids are absent."""
-    ids = sorted({str(j) for j in job_ids if is_slurm_job_id(j)})
-    states: dict[str, str] = {}
-    for i in range(0, len(ids), 200):
-        chunk = ids[i:i + 200]
-        for line in _run(["squeue", "-h", "-o", "%i|%T", "-j", ",".join(chunk)]).splitlines():
-            jid, _, state = line.partition("|")
-            if jid.strip() in chunk and state:
-                states[jid.strip()] = state.strip().upper()
-        rest = [j for j in chunk if j not in states]
-        if rest:
-            for line in _run(["sacct", "-n", "-X", "-P", "-j", ",".join(rest), "-o", "JobID,State"]).splitlines():
-                jid, _, state = line.partition("|")
-                if jid.strip() in rest and state:
-                    states[jid.strip()] = state.split()[0].upper()
-    return states
-
-
-def sacct_state(job_id: str) -> str:
-    """One job's state (UNKNOWN when Slurm does not know it)."""
-    return query_states([job_id]).get(str(job_id), "UNKNOWN")
-
-
-class StateCache:
-    """Job states shared by all jobs of an executor, refreshed by one query at most every `interval` seconds,
-    so polling many jobs costs slurmctld two commands per interval, not two per job per poll."""
-
-    def __init__(self, interval: float = 2.0):
-        self.interval = interval
-        self.watched: set[str] = set()
-        self.states: dict[str, str] = {}
-        self.stamp = 0.0
-
-    def watch(self, job_id: str) -> None:
-        self.watched.add(str(job_id))
-        self.stamp = 0.0  # a new job: the next question refreshes
-
-    def forget(self, job_id: str) -> None:
-        self.watched.discard(str(job_id))
-
-    def state(self, job_id: str) -> str:
-        job_id = str(job_id)
-        if job_id not in self.watched:
-            self.watch(job_id)
-        if time.monotonic() - self.stamp >= self.interval:
-            self.states = query_states(self.watched)
-            self.stamp = time.monotonic()
-        return self.states.get(job_id, "UNKNOWN")
-
-
-def slurm_logs(folder: Path, job_id: str) -> list[Path]:
-    """The Slurm output files of a job (submitit writes FOLDER/JOBID/JOBID_TASK_log.{out,err})."""
-    d = Path(folder) / str(job_id)
-    return sorted(d.glob(f"{job_id}_*_log.err")) + sorted(d.glob(f"{job_id}_*_log.out"))
-
-
-def slurm_log_tail(folder: Path, job_id: str, lines: int = 30) -> str:
-    """The last lines of a job's Slurm logs (errors first: they say why it failed)."""
-    parts = []
-    for path in slurm_logs(folder, job_id):
-        try:
-            text = path.read_text(errors="replace").strip()
-        except OSError:
-            continue
-        if text:
-            parts.append(f"[{path.name}]\n" + "\n".join(text.splitlines()[-lines:]))
-    return "\n".join(parts)
 
 
 class SlurmJob(Job):
@@ -554,69 +340,3 @@ class _environment:
                 os.environ[k] = v
 
 
-NETWORK_FS = {"nfs", "nfs4", "cifs", "smbfs", "smb3", "lustre", "gpfs", "beegfs", "glusterfs", "fuse.glusterfs",
-              "ceph", "fuse.ceph", "9p", "afs", "fuse.sshfs", "panfs", "wekafs", "fuse.beegfs", "orangefs"}
-
-
-def _read_mounts() -> str:
-    try:
-        return Path("/proc/mounts").read_text()
-    except OSError:
-        return ""
-
-
-def filesystem_type(path: Path, mounts: str | None = None) -> str:
-    """The type of the file system holding `path`: the longest mount point of /proc/mounts (or the `mounts`
-    text given) that contains it; empty when unknown."""
-    path = Path(path).resolve()
-    best, fstype = "", ""
-    for line in (_read_mounts() if mounts is None else mounts).splitlines():
-        parts = line.split()
-        if len(parts) < 3:
-            continue
-        mount = parts[1].replace("\\040", " ")
-        inside = str(path) == mount or mount == "/" or str(path).startswith(mount.rstrip("/") + "/")
-        if inside and len(mount) >= len(best):
-            best, fstype = mount, parts[2]
-    return fstype
-
-
-def sqlite_path(store_url: str) -> Path | None:
-    """The database file of a sqlite URL (None for other databases and in-memory SQLite)."""
-    if not store_url.startswith("sqlite"):
-        return None
-    path = store_url.split(":///", 1)[-1] if ":///" in store_url else ""
-    path = path.split("?", 1)[0]
-    if not path or path == ":memory:":
-        return None
-    return Path(path)
-
-
-def refuse_sqlite_on_network_fs(store_url: str, fstype: str | None = None, mounts: str | None = None) -> None:
-    """SQLite on a network file system corrupts or locks under many writers: refuse it with the Slurm executor.
-    `fstype` or `mounts` replace what /proc/mounts says (tests, other systems)."""
-    path = sqlite_path(store_url)
-    if path is None:
-        return
-    if fstype is None:
-        where = path.parent
-        while mounts is None and not where.exists() and where != where.parent:  # the folder may not exist yet
-            where = where.parent
-        fstype = filesystem_type(where, mounts)
-    if fstype in NETWORK_FS:
-        raise StereoError(f"the store {path} is SQLite on a network file system ({fstype}); with the slurm executor "
-                          f"use PostgreSQL: --store postgresql+psycopg://USER:PASSWORD@HOST/DB")
-
-
-def node_slurm_states(nodes: Iterable[tuple[str, str | None, str | None]]) -> dict[str, dict]:
-    """For `status`: {node key: {"job_id", "state"}} of nodes given as (key, stored job id, run folder), with
-    the newest job id of each run folder and its Slurm state, in one query. Nodes without a Slurm job are absent."""
-    ids: dict[str, str] = {}
-    for key, stored, run_dir in nodes:
-        jid = newest_job_id(Path(run_dir) if run_dir else None, stored)
-        if jid:
-            ids[key] = jid
-    if not ids or shutil.which("squeue") is None:
-        return {k: {"job_id": j, "state": None} for k, j in ids.items()}
-    states = query_states(ids.values())
-    return {k: {"job_id": j, "state": states.get(j)} for k, j in ids.items()}
