@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from stereo.errors import StereoError
+from stereo.models import create_model
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 
@@ -81,7 +82,6 @@ def measure_step(model_name: str, model_args: dict | None = None, *, device: str
     size) of `model_name` on `device`. Returns {"model", "model_args", "device", "device_name", "batch", "crop",
     "precision", "steps", "train_step_s", "eval_s", "torch"}; "train_step_s" is None for an untrainable model."""
     from stereo.evaluate import predict
-    from stereo.models import create_model
     from stereo.protocols import Padding
     from stereo.train import compute_loss, optimizer_step, parameter_groups
     from stereo.transforms import collate

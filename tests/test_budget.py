@@ -253,7 +253,7 @@ def test_halving_pauses_stops_and_a_full_run_continues_to_the_uninterrupted_weig
 
 
 def test_a_full_run_replans_each_fine_tunes_own_pauses_and_no_others(tmp_path):
-    from orchestrator.cli.rank import plan_rank
+    from orchestrator.planning.plan import plan_rank
     cfg = load_config(tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, extra={"evaluation": {"at": [0.5]}}))
     _, plan, _, singles = plan_rank(cfg)
     alpha, beta = singles["alpha"], singles["beta"]

@@ -24,8 +24,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("orchestrator", "stereo")
 
-#: Libraries whose import costs a noticeable part of a second or more (or that are optional extras).
-HEAVY = frozenset({"torch", "cv2", "matplotlib", "pandas", "sqlalchemy", "alembic", "numba", "scipy", "timm",
+#: Libraries whose import costs a noticeable part of a second or more (or that are optional extras); numpy is one
+#: on a busy machine (half a second), and the configuration and the command line's start go without it.
+HEAVY = frozenset({"numpy", "torch", "cv2", "matplotlib", "pandas", "sqlalchemy", "alembic", "numba", "scipy", "timm",
                    "transformers", "huggingface_hub", "safetensors", "mlflow", "submitit", "tensorboard",
                    "pyarrow", "h5py", "psycopg", "onnx", "onnxruntime", "argcomplete"})
 
@@ -33,12 +34,22 @@ HEAVY = frozenset({"torch", "cv2", "matplotlib", "pandas", "sqlalchemy", "alembi
 ALLOWED: dict[tuple[str, str], str] = {
     ("orchestrator.running.executors.forkserver", "*"):
         "the warm-up imports what jobs use in the warm process, whose forked children then become jobs",
+    ("orchestrator.running.executors", "orchestrator.running.executors.local"):
+        "`create_executor` loads the one back-end asked for; the package's interface (`base`) loads without them",
+    ("orchestrator.running.executors", "orchestrator.running.executors.slurm"):
+        "`create_executor` loads the one back-end asked for; the package's interface (`base`) loads without them",
     ("orchestrator.report", "orchestrator.report.render"):
         "`orchestrator.report.write_report` on first use: the report's data model loads without the renderers",
 }
 
+#: Imports against the rooms' order, each with its reason (importing module, imported module).
+UPWARD: dict[tuple[str, str], str] = {
+    ("orchestrator.config.executor", "orchestrator.running.executors.slurm_setup"):
+        "the `executor.slurm` block is validated by the Slurm executor's own option table (plain data and checks)",
+}
+
 #: Packages whose function-local imports are not judged yet, with why (none once issue 18 has landed).
-PENDING = {"orchestrator.config": "being split into a package by issue 18 item 2; its imports are judged after"}
+PENDING: dict[str, str] = {}
 
 #: Rooms whose function-local imports of project modules are their design (see the module docstring).
 LAZY_ROOMS = ("orchestrator.cli",)
@@ -235,7 +246,7 @@ def room_of(module: str) -> tuple[int, str] | None:
 def upward_imports(imports: list[Import], modules) -> list[str]:
     out = []
     for imp in imports:
-        if not imp.project or imp.importer.startswith(tuple(PENDING)):
+        if not imp.project or imp.importer.startswith(tuple(PENDING)) or (imp.importer, imp.target) in UPWARD:
             continue
         here, there = room_of(imp.importer), room_of(imp.target)
         if here is None or there is None:

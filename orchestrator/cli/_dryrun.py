@@ -25,7 +25,7 @@ def open_existing(config):
 
 def rank_plan(config, args):
     """The plan `rank` would run (halving plans its rungs too: an upper bound of what it trains)."""
-    from orchestrator.cli.rank import plan_rank
+    from orchestrator.planning.plan import plan_rank
     fractions = ()
     if getattr(args, "budget", "full") == "halving":
         from orchestrator.results import budget

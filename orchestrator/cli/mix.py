@@ -8,7 +8,7 @@ import sys
 from stereo.errors import StereoError
 
 from orchestrator.cli.common import emit_json
-from orchestrator.cli.rank import add_run_arguments, baselines, model_metrics, plan_rank, run_rank
+from orchestrator.cli.rank import add_run_arguments, baselines, model_metrics, run_rank
 
 
 def register(subparsers) -> None:
@@ -104,6 +104,7 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
+    from orchestrator.planning.plan import plan_rank
     from orchestrator.running.scheduler import open_store, register_experiment
     config = load_config_from_args(args)
     if args.up_to > len(config.train) or args.up_to < 1:

@@ -52,29 +52,6 @@ def model_metrics(store, model_key: str, config) -> dict[str, float | None]:
             for e in store.evaluations(model_keys=[model_key])}
 
 
-def plan_rank(config, fractions=(), paused=None, dry_run=False):
-    """Plan (datasets checked, fingerprints taken) before anything is stored or started:
-    (planner, plan, baseline node, singles) of the ranking model; with several models the plan also holds
-    every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
-    `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
-    rungs); `paused`: {fine-tune key: fractions of its stored segments} (`budget.stored_fractions`);
-    `dry_run`: missing dataset roots and checkpoints are planned around (`Planner.dry_run`), not refused."""
-    from orchestrator.planning.plan import check_runnable, model_planners, preflight
-    if dry_run:
-        check_runnable(config)
-    else:
-        preflight(config)
-    planner, *others = model_planners(config)
-    for p in (planner, *others):
-        p.dry_run = dry_run
-    planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
-    planner.extra_fractions = dict(paused or {})
-    plan, base, singles = planner.rank_plan()
-    for other in others:
-        plan.extend(other.baseline_plan()[0])
-    return planner, plan, base, singles
-
-
 def baselines(config, store, planner) -> list[dict]:
     """Every configured model's baseline: {"model", "node", "metrics"} (ranking model first)."""
     out = []
@@ -87,6 +64,7 @@ def baselines(config, store, planner) -> list[dict]:
 def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """Run the rank plan and store its ranking; returns (exit code, {"ranking_id", "entries", "failures",
     "baseline", "budget"}; halving adds "rungs" and "fidelity")."""
+    from orchestrator.planning.plan import plan_rank
     from orchestrator.results import budget
     from orchestrator.results.current import ranked_nodes, ranking_basis
     if getattr(args, "budget", "full") == "halving":
@@ -116,6 +94,7 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
 
 def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, dict]:
     """Every fine-tune to the end of its schedule (a run paused by halving continues from its last segment)."""
+    from orchestrator.planning.plan import plan_rank
     from orchestrator.results.budget import budget_figures, stored_fractions
     from orchestrator.results.ranking import rank
     from orchestrator.results.stored import measured_candidates
@@ -177,6 +156,7 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
 
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
+    from orchestrator.planning.plan import plan_rank
     from orchestrator.running.scheduler import open_store, register_experiment
     config = load_config_from_args(args)
     if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):

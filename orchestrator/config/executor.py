@@ -4,6 +4,7 @@ from __future__ import annotations
 from orchestrator.config.keys import Key, Section
 from orchestrator.config.model import ExecutorConfig, TrackingConfig
 from orchestrator.config.reader import Reader
+from orchestrator.running.executors.slurm_setup import SLURM_OPTIONS, check_options
 from stereo.errors import StereoError
 
 
@@ -68,7 +69,6 @@ def parse_executor(r: Reader, value, path) -> ExecutorConfig:
 def slurm_options(r: Reader, value, path) -> dict:
     """The `executor.slurm` block, checked whatever the executor kind (a typo must not wait for `--executor
     slurm` on the cluster to show)."""
-    from orchestrator.running.executors.slurm import SLURM_OPTIONS, check_options
     options = r.mapping(value, path, SLURM_OPTIONS)
     try:
         check_options(options)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from orchestrator.config.errors import ConfigError, fmt_path, key_path, line_of
+from orchestrator.secrets import mask_url
 
 BENCHMARKS = ("kitti12", "kitti15", "middlebury", "eth3d")
 HEADLINE_METRIC = {"kitti12": "d1", "kitti15": "d1", "middlebury": "bad2", "eth3d": "bad1"}
@@ -34,7 +35,7 @@ class DatasetConfig:
 
     def build(self, **option_fields):
         """The dataset's loader (`StereoDataset`); `option_fields` override the configured options."""
-        from stereo.datasets import build_dataset
+        from stereo.datasets import build_dataset  # numpy: the configuration loads without it
         options = {**self.option_fields(), **option_fields}
         return build_dataset(self.format, self.root, name=self.name, **options)
 
@@ -263,7 +264,6 @@ class ExperimentConfig:
     @property
     def store_display(self) -> str:
         """The store URL as messages and outputs show it (password masked)."""
-        from orchestrator.secrets import mask_url
         return mask_url(self.store)
 
     @property

@@ -13,6 +13,7 @@ from orchestrator.config.errors import ConfigError, fmt_path
 from orchestrator.config.model import ExperimentConfig
 from orchestrator.config.parse import parse_config
 from orchestrator.config.store_url import command_line_store
+from orchestrator.secrets import register_text
 
 DEFAULT_CONFIG = "experiments.yaml"
 DEMO_CONFIG = "demo.yaml"
@@ -61,7 +62,6 @@ def apply_override(data: dict, assignment: str) -> None:
     parts = [p for p in key.strip().split(".") if p]
     if not parts:
         raise ConfigError(f"--set {assignment!r}: empty key")
-    from orchestrator.secrets import register_text
     register_text(text)   # a password in a value that does not parse still reaches the error message in pieces
     try:
         value = yaml.safe_load(text) if text.strip() else None

@@ -6,6 +6,7 @@ import os
 
 from orchestrator.config.keys import Key, Section
 from orchestrator.config.reader import Reader
+from orchestrator.secrets import register_url
 
 STORE_URL_ENV = "STEREO_STORE_URL"
 
@@ -19,7 +20,6 @@ STORE = Section("The result store, with its password kept out of this file.", {
 def parse_store(r: Reader, store) -> tuple[str | None, float]:
     """`store: URL` or `store: {url | url_file, retry_seconds}` → (URL or None, retry seconds). A password
     is best kept out of the configuration: in the file `url_file` names, or in $STEREO_STORE_URL."""
-    from orchestrator.secrets import register_url
     if store is None or isinstance(store, str):
         url = None if store is None else r.string(store, ("store",))
         register_url(url)
@@ -46,6 +46,5 @@ def command_line_store(given: str | None) -> str | None:
     else None (registered, so that its password is masked)."""
     url = given if given is not None else (os.environ.get(STORE_URL_ENV) or None)
     if url is not None:
-        from orchestrator.secrets import register_url
         register_url(url)
     return url

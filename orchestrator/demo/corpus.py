@@ -215,7 +215,7 @@ def _render_set(standin: StandIn, folder: Path, fmt: str, count: int, seed: int,
             partial.rename(folder)
             return
         except OSError:
-            if render and _read_stamp(folder) != recipe:  # not another demo's identical result: a real failure
+            if _read_stamp(folder) != recipe:  # not another demo's identical result: a real failure
                 raise
     shutil.rmtree(partial, ignore_errors=True)
 

@@ -21,7 +21,6 @@ from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, Mo
 from orchestrator.planning.graph import (KINDS, MODEL_ROLES, TRAINING_KINDS, Plan, PlanNode,  # noqa: F401
                                          content_key, critical_path)  # the graph's types, by their old address too
 from orchestrator.planning.segments import add_segments
-from stereo.datasets.base import file_sha256
 from stereo.errors import StereoError
 
 
@@ -42,6 +41,7 @@ def code_version() -> tuple[str | None, bool | None]:
 
 
 def file_digest(path: Path) -> str:
+    from stereo.datasets.base import file_sha256  # numpy: planning loads without it until a file is hashed
     return file_sha256(path)[:20]
 
 
@@ -357,3 +357,25 @@ def preflight(config: ExperimentConfig) -> None:
     check_runnable(config)
     config.check_roots()
     check_results_writable(config)
+
+
+def plan_rank(config, fractions=(), paused=None, dry_run=False):
+    """Plan (datasets checked, fingerprints taken) before anything is stored or started:
+    (planner, plan, baseline node, singles) of the ranking model; with several models the plan also holds
+    every other model's baseline (its pretrained model, evaluated), the SF-only rows of the strategy table.
+    `fractions`: more points at which fine-tunes pause and are evaluated, beside `evaluation.at` (halving's
+    rungs); `paused`: {fine-tune key: fractions of its stored segments} (`results.budget.stored_fractions`);
+    `dry_run`: missing dataset roots and checkpoints are planned around (`Planner.dry_run`), not refused."""
+    if dry_run:
+        check_runnable(config)
+    else:
+        preflight(config)
+    planner, *others = model_planners(config)
+    for p in (planner, *others):
+        p.dry_run = dry_run
+    planner.fractions = tuple(sorted(set(planner.fractions) | set(fractions)))
+    planner.extra_fractions = dict(paused or {})
+    plan, base, singles = planner.rank_plan()
+    for other in others:
+        plan.extend(other.baseline_plan()[0])
+    return planner, plan, base, singles

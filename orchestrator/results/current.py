@@ -147,7 +147,7 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
                     planned=None) -> CurrentResults:
     """The results of the current configuration's plan (rank plan, and the mixes of the ranking they came from).
 
-    `planned` is a (planner, plan, baseline, singles) tuple already made (`orchestrator.cli.rank.plan_rank`)."""
+    `planned` is a (planner, plan, baseline, singles) tuple already made (`orchestrator.planning.plan.plan_rank`)."""
     if planned is None:
         planner = planner or Planner(config)
         plan, base, singles = planner.rank_plan()

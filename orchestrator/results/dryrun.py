@@ -12,11 +12,18 @@ here). The wall time replays the plan on the executor's resources (list scheduli
 from __future__ import annotations
 
 import heapq
+import re
 import sys
 from pathlib import Path
 
+from orchestrator.config.errors import key_path, line_of
 from orchestrator.planning.plan import KINDS, TRAINING_KINDS, Plan, critical_path
+from orchestrator.running.executors.local import local_resources
+from orchestrator.running.timings import closest, scale, timings
 from orchestrator.store import DONE, FAILED
+from stereo.datasets import get_family
+from stereo.datasets.base import DatasetOptions
+from stereo.errors import StereoError
 
 TRAINED = (*TRAINING_KINDS, "segment")
 
@@ -30,7 +37,6 @@ def executor_resources(config) -> dict:
     if ex.kind == "slurm":
         return {"kind": "slurm", "device": "cuda" if gpus_per_run else "cpu", "units": None,
                 "gpus_per_training": gpus_per_run, "gpus_here": None}
-    from orchestrator.running.executors.local import local_resources
     gpus, slots, _ = local_resources(config)
     if gpus:
         return {"kind": "local", "device": "cuda", "units": len(gpus), "gpus_per_training": min(gpus_per_run, len(gpus)),
@@ -47,7 +53,6 @@ def ex_gpus(config) -> int:
 # ------------------------------------------------------------------------------------------------ the plan
 def missing_roots(config) -> list[dict]:
     """Configured datasets whose root does not exist (pseudo-stereo sources are written by their synth node)."""
-    from orchestrator.config.errors import key_path, line_of
     out = []
     for ds in config.all_datasets():
         if ds.synth or ds.root.exists():
@@ -81,7 +86,6 @@ def to_run(plan: Plan, states: dict[str, str], *, retry_failed: bool = False, re
     for pattern in rerun:
         found = plan.select(pattern)
         if not found:
-            from stereo.errors import StereoError
             raise StereoError(f"--rerun {pattern!r} matches no node of this plan (give a key prefix, a node name "
                               f"such as finetune:FSD, a kind such as evaluate, or a row label)")
         again |= {n.key for n in found}
@@ -103,9 +107,6 @@ def benchmark_images(config) -> dict[str, dict]:
     """{benchmark: {"images", "pixels", "from"}} of each configured benchmark: counted and measured (its first
     pair) when its data is here; otherwise its `metadata.samples` or the complete benchmark's sample count its
     format knows, and the size its `metadata.resolution` states as WxH (None where nothing says)."""
-    import re
-    from stereo.datasets import get_family
-    from stereo.datasets.base import DatasetOptions
     out = {}
     for b in config.benchmarks:
         info = {"images": None, "pixels": None, "from": "data"}
@@ -135,7 +136,6 @@ def bench_command(model: str, device: str, batch: int, crop) -> str:
 
 def estimate(config, plan: Plan, run: set, measured: list, resources: dict, images: dict) -> dict:
     """Seconds per node to run on the executor's device, per model and device the totals, and the wall time."""
-    from orchestrator.running.timings import closest, scale
     device = resources["device"]
     wanted = ["cuda"] if resources.get("gpus_here") == 0 else []    # GPUs asked for, none here: estimate them too
 
@@ -245,7 +245,6 @@ def makespan(plan: Plan, run: set, seconds: dict[str, float], resources: dict) -
 # ------------------------------------------------------------------------------------------------ the summary
 def summary(config, command: str, plan: Plan, store, *, retry_failed=False, rerun=(), notes=()) -> dict:
     """The dry run's outcome as plain data (what `--json` prints)."""
-    from orchestrator.running.timings import timings
     states = node_states(store, plan)
     run, kept_failed = to_run(plan, states, retry_failed=retry_failed, rerun=rerun)
     kinds = {}

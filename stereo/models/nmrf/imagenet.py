@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
+from stereo.models.checkpoint import _is_state_dict, read_file, strict_mismatch, strip_ddp_prefix
 
 # not weights of the backbone: the classifier, and buffers the original release saved with the weights
 IGNORED_PREFIXES = ("norm.", "head.")
@@ -37,7 +38,6 @@ _BLOCK = re.compile(r"^layers\.(\d+)\.blocks\.(\d+)\.")
 
 def _unwrap(obj, path: Path) -> dict[str, torch.Tensor]:
     """The state dict inside a loaded file: plain, or under `model` / `state_dict` / `model_state`."""
-    from stereo.models.checkpoint import _is_state_dict, strip_ddp_prefix
     for key in ("model", "state_dict", "model_state"):
         if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
             obj = obj[key]
@@ -80,8 +80,6 @@ def describe_size(state: dict[str, torch.Tensor]) -> str:
 def load_swin_imagenet(backbone: nn.Module, path: str | Path) -> str:
     """Load the Swin-T ImageNet weights of `path` into `backbone` (our `SwinTransformer`); returns the layout
     found ("original" or "timm"). Strict on the backbone's own parameters; ModelError otherwise."""
-    from stereo.models.checkpoint import read_file, strict_mismatch
-
     path = Path(path)
     state = _unwrap(read_file(path), path)
     layout = swin_layout(state)
