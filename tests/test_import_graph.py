@@ -332,18 +332,20 @@ def test_function_local_imports_of_project_modules_defer_a_heavy_library():
 
 
 def counts(imports: list[Import]) -> dict[str, int]:
-    """Function-local imports by imported name (`from m import a, b` counts two when a and b are modules)."""
+    """Function-local imports of project modules, one per import statement and project module it names."""
     local = [i for i in imports if i.local and i.project]
-    return {"orchestrator's own modules, in orchestrator/": sum(1 for i in local if i.importer.startswith(
-                "orchestrator") and i.target.startswith("orchestrator")),
-            "project modules, in orchestrator/ and stereo/": len(local),
-            "import statements of project modules inside functions": len({(i.importer, i.line) for i in local})}
+    own = [i for i in local if i.importer.startswith("orchestrator") and i.target.startswith("orchestrator")]
+    return {"orchestrator's own modules, in orchestrator/": len(own),
+            "... of which in orchestrator/cli/ (the commands' lazy imports)": sum(
+                1 for i in own if i.importer.startswith(LAZY_ROOMS)),
+            "project modules, in orchestrator/ and stereo/": len(local)}
 
 
 if __name__ == "__main__":
     mods = module_files()
     for what, n in counts(read_imports(mods)).items():
         print(f"{n:5d}  function-local imports of {what}")
+    print(f"{len(find_cycles(read_imports(mods))):5d}  circles")
     sizes = sorted((len(p.read_text().splitlines()), str(p.relative_to(ROOT))) for m, p in mods.items()
                    if m.startswith("orchestrator"))
     for n, p in sizes[-int(sys.argv[1]) if len(sys.argv) > 1 else -10:]:

@@ -98,7 +98,8 @@ def run_pretrain_only(cfg: Path, results: Path, on_start=None):
     store as `orchestrate` uses them); returns (report, store)."""
     from orchestrator.config import load_config
     from orchestrator.planning.plan import Plan, Planner
-    from orchestrator.running.scheduler import execute, open_store, register_experiment
+    from orchestrator.running.scheduler import execute
+    from orchestrator.running.session import open_store, register_experiment
     config = load_config(cfg, results_dir=results, executor="slurm")
     plan = Plan()
     plan.add(Planner(config).pretrain())

@@ -69,7 +69,7 @@ def run(args) -> int:
     import shutil
 
     from orchestrator.config import load_config_from_args
-    from orchestrator.running.scheduler import open_store
+    from orchestrator.running.session import open_store
     from stereo.errors import StereoError
     config = load_config_from_args(args)
     store = open_store(config, create=False)

@@ -140,7 +140,7 @@ def run(args) -> int:
     from orchestrator.cli.mix import run_mix
     from orchestrator.config import load_config_from_args
     from orchestrator.demo.corpus import build_demo_corpus
-    from orchestrator.running.scheduler import open_store, register_experiment
+    from orchestrator.running.session import open_store, register_experiment
     results = Path(args.results or "results")
     results.mkdir(parents=True, exist_ok=True)
     if not args.quiet:

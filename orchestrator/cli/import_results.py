@@ -67,7 +67,7 @@ def _vocabulary(store, experiment: str | None) -> tuple[list[str] | None, dict[s
 def run(args) -> int:
     from orchestrator.cli._locate import locate
     from orchestrator.report.imported import read_results_csv
-    from orchestrator.running.scheduler import register_experiment
+    from orchestrator.running.session import register_experiment
 
     located = locate(args)
     store = located.open_store(create=True)

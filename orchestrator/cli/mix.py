@@ -105,7 +105,7 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
     from orchestrator.planning.plan import plan_rank
-    from orchestrator.running.scheduler import open_store, register_experiment
+    from orchestrator.running.session import open_store, register_experiment
     config = load_config_from_args(args)
     if args.up_to > len(config.train) or args.up_to < 1:
         raise StereoError(f"--up-to must be between 1 and the number of training datasets ({len(config.train)}), "

@@ -157,7 +157,7 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
 def run(args) -> int:
     from orchestrator.config import load_config_from_args
     from orchestrator.planning.plan import plan_rank
-    from orchestrator.running.scheduler import open_store, register_experiment
+    from orchestrator.running.session import open_store, register_experiment
     config = load_config_from_args(args)
     if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):
         from orchestrator.config import ConfigError

@@ -11,12 +11,11 @@ last checkpoint up to `max_attempts` times. Ctrl-C stops the children, marks the
 the store consistent.
 
 Beside it: `states` (what this orchestrator knows of the plan's node states, from the store's change log;
-`--rerun`'s reset) and `display` (what a run shows on the terminal). The entry points `open_store`,
-`register_experiment`, `execute` and `summarize` close this module.
+`--rerun`'s reset) and `display` (what a run shows on the terminal). The entry points `execute` and
+`summarize` close this module; `session` opens the store a command's run uses.
 """
 from __future__ import annotations
 
-import json
 import signal
 import socket
 import sys
@@ -31,7 +30,6 @@ from orchestrator.running.display import Display, format_seconds, last_log_recor
 from orchestrator.running.executors import create_executor
 from orchestrator.running.executors.base import Executor, Job, JobState, Task, read_result
 from orchestrator.running.states import StateView, new_owner, reset_nodes  # noqa: F401  (also named here)
-from orchestrator.secrets import mask_url
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store, StoreUnavailable
 from stereo.errors import StereoError
 
@@ -413,21 +411,6 @@ def _terminate(signum, frame):
 
 
 # ------------------------------------------------------------------------------------------------ entry points
-
-def open_store(config, create: bool = True) -> Store:
-    """The store the configuration (or --store / --results) names."""
-    return Store(config.store, create=create, retry_seconds=config.store_retry_seconds)
-
-
-def register_experiment(store: Store, config) -> int:
-    """Record (or refresh) the experiment row: name, protocol, benchmark order and the configuration as data."""
-    raw = json.loads(json.dumps(config.raw, default=str)) if config.raw else {}
-    if isinstance(raw.get("store"), str):   # the row keeps no password (nor where its file is)
-        raw["store"] = mask_url(raw["store"])
-    elif isinstance(raw.get("store"), dict) and raw["store"].get("url"):
-        raw["store"] = dict(raw["store"], url=mask_url(raw["store"]["url"]))
-    return store.upsert_experiment(config.name, config.protocol, [b.benchmark for b in config.benchmarks], raw)
-
 
 def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_failed: bool = False,
             rerun: Iterable[str] = (), display: bool = True, executor: Executor | None = None) -> RunReport:
