@@ -9,7 +9,6 @@ from stereo.errors import StereoError
 
 
 def _slurm_keys() -> dict:
-    from orchestrator.running.executors.slurm import SLURM_OPTIONS
     return {"properties": {k: {"description": doc} for k, doc in SLURM_OPTIONS.items()},
             "additionalProperties": False}
 
