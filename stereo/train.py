@@ -42,6 +42,8 @@ from stereo.superpixels import LABEL_KEY as SUPERPIXELS, AddSuperpixels
 from stereo.tracking import open_trackers
 from stereo.transforms import Compose, build_train_transform, collate
 
+OCCLUDED = "occluded"   # batch key (stereo.transforms.collate): GT pixels the dataset marks occluded
+
 LAST, FINAL, LOG = "last.pt", "final.pt", "log.jsonl"
 SUPERPIXEL_CACHE = "superpixel-cache"  # default cache of LSC labels, beside the run folder
 
@@ -233,6 +235,8 @@ def _training_transform(config: TrainConfig):
 def _loss(model, output, batch, max_disp):
     if callable(getattr(model, "loss", None)):
         extra = {SUPERPIXELS: batch[SUPERPIXELS]} if getattr(model, "needs_superpixels", False) else {}
+        if getattr(model, "uses_occlusion", False):
+            extra[OCCLUDED] = batch.get(OCCLUDED)   # None: no sample's dataset passes occlusion
         return model.loss(output, batch["disp"], batch["valid"], **extra)
     return sequence_loss(output, batch["disp"], batch["valid"], max_disp=max_disp,
                          weights=getattr(model, "loss_weights", None))
@@ -241,7 +245,8 @@ def _loss(model, output, batch, max_disp):
 def compute_loss(runner, bare, batch: dict, device, max_disp: float, autocast, channels_last: bool) -> torch.Tensor:
     """Forward one collated batch (under `autocast`) and return the model's own loss or the default one."""
     left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
-    target = {k: batch[k].to(device, non_blocking=True) for k in ("disp", "valid", SUPERPIXELS) if k in batch}
+    target = {k: batch[k].to(device, non_blocking=True) for k in ("disp", "valid", SUPERPIXELS, OCCLUDED)
+              if k in batch}
     if channels_last:
         left = left.contiguous(memory_format=torch.channels_last)
         right = right.contiguous(memory_format=torch.channels_last)

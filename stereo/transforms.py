@@ -41,7 +41,8 @@ def denormalize(t: torch.Tensor) -> np.ndarray:
 
 def collate(samples: Sequence[dict]) -> dict:
     """Stack same-sized samples into a batch: left/right normalised B×3×H×W, disp B×1×H×W float32,
-    valid/nocc B×1×H×W bool, name list; `super_pixel_label` B×1×H×W int32 when every sample has one."""
+    valid/nocc B×1×H×W bool, name list; `super_pixel_label` B×1×H×W int32 when every sample has one;
+    `occluded` B×1×H×W bool (valid & ~nocc, False for samples without `occlusion`) when any sample has it."""
     batch = {
         "left": normalize(np.stack([s["left"] for s in samples])),
         "right": normalize(np.stack([s["right"] for s in samples])),
@@ -52,6 +53,9 @@ def collate(samples: Sequence[dict]) -> dict:
     }
     if all("super_pixel_label" in s for s in samples):
         batch["super_pixel_label"] = torch.from_numpy(np.stack([s["super_pixel_label"] for s in samples]))[:, None]
+    if any(s.get("occlusion") for s in samples):   # occluded GT pixels where the dataset's mask reaches the loss
+        batch["occluded"] = batch["valid"] & ~batch["nocc"] & torch.tensor(
+            [bool(s.get("occlusion")) for s in samples]).view(-1, 1, 1, 1)
     return batch
 
 

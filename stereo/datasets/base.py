@@ -24,7 +24,8 @@ class Sample(TypedDict, total=False):
     left, right: H×W×3 uint8 RGB. disp: H×W float32 disparity of the left view in pixels (0 where invalid).
     valid: H×W bool, GT exists. nocc: H×W bool, GT exists and is not occluded (== valid without an occlusion
     mask). name: str, unique within the dataset (KITTI frame id, Middlebury/ETH3D scene, relative stem...).
-    Optional: "source" (dataset name inside a mix), "index" (position in the dataset).
+    Optional: "source" (dataset name inside a mix), "index" (position in the dataset), "occlusion" (True: `nocc`
+    marks occlusion a training loss may use, `Family.trains_with_occlusion`).
     """
 
     left: np.ndarray
@@ -35,6 +36,7 @@ class Sample(TypedDict, total=False):
     name: str
     source: str
     index: int
+    occlusion: bool
 
 
 REQUIRED_KEYS = ("left", "right", "disp", "valid", "nocc", "name")
@@ -94,6 +96,9 @@ class Family(ABC):
     description: str = ""
     #: the per-sample file marking non-occluded pixels (SampleFiles.extra["mask"]), for families that have one
     nocc_mask: str | None = None
+    #: whether training losses that take occlusion (NMRF's) get this family's `valid & ~nocc` as the occluded
+    #: pixels: True where upstream OpenStereo's data pipeline passes the dataset's occlusion mask (docs/RECIPE.md)
+    trains_with_occlusion: bool = False
 
     @abstractmethod
     def discover(self, root: Path, options: DatasetOptions) -> list[SampleFiles]:
@@ -190,6 +195,8 @@ class StereoDataset:
         sample = check_sample(sample, f"dataset {self.name!r}, sample {files.name!r}")
         sample["source"] = self.name
         sample["index"] = index
+        if self.family.trains_with_occlusion:
+            sample["occlusion"] = True
         if self.transform is not None:
             if seed is None:
                 seed = int.from_bytes(hashlib.blake2b(f"{self.seed}:{index}".encode(), digest_size=8).digest(), "little")

@@ -20,6 +20,7 @@ ETH3D_SCENES = tuple(
 @register_family
 class Eth3d(NativeFamily):
     id = "eth3d"
+    trains_with_occlusion = True   # upstream passes its occlusion mask to the loss
     nocc_mask = "mask0nocc.png"
     description = "ETH3D two-view training (PFM, inf = no GT, mask0nocc; GT in two_view_training_gt/ or merged), 27 scenes"
 

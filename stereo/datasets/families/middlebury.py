@@ -36,6 +36,7 @@ def scene_files(folder: Path, name: str, right: str = "im1.png", gt: Path | None
 @register_family
 class MiddEval3(NativeFamily):
     id = "middlebury"
+    trains_with_occlusion = True   # upstream passes its occlusion mask to the loss
     nocc_mask = "mask0nocc.png"
     description = "Middlebury MiddEval3 training{Q,H,F} (--resolution; disp0GT.pfm, mask0nocc 255 = non-occluded), 15 scenes"
 

@@ -19,6 +19,7 @@ from stereo.io import read_gray
 @register_family
 class Sintel(NativeFamily):
     id = "sintel"
+    trains_with_occlusion = True   # upstream passes its occlusion mask to the loss
     description = "MPI Sintel stereo training (--pass clean|final; RGB disparity R*4+G/64+B/16384, occlusions -> nocc)"
 
     def find_samples(self, root: Path, options: DatasetOptions):

@@ -104,8 +104,12 @@ def disparity_loss(disp_pred: torch.Tensor, gt: torch.Tensor, max_disp: float) -
 
 
 def loss_terms(output: dict, disp: torch.Tensor, valid: torch.Tensor, super_pixel_label: torch.Tensor,
-               max_disp: float = 192) -> dict[str, torch.Tensor]:
-    """Every weighted term by upstream's name. disp/valid/labels [B, H, W] or [B, 1, H, W]."""
+               max_disp: float = 192, occluded: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Every weighted term by upstream's name. disp/valid/labels/occluded [B, H, W] or [B, 1, H, W].
+
+    `occluded`: the left view's occluded pixels where the dataset gives them (upstream: Sintel's occlusion maps,
+    Middlebury's and ETH3D's non-occlusion masks), else none; the right view's map is always empty, as upstream's
+    pipeline makes it."""
     def plane(t):
         return t[:, 0] if t.dim() == 4 else t
     gt = plane(disp).float().clone()
@@ -113,9 +117,10 @@ def loss_terms(output: dict, disp: torch.Tensor, valid: torch.Tensor, super_pixe
     labels = plane(super_pixel_label)
     modes = downsample_disp(gt, labels).reshape(-1, 4)
     proposals = (output["proposal"] * 8).reshape(-1, output["proposal"].shape[-1])
-    no_occlusion = torch.zeros_like(gt, dtype=torch.bool)  # SceneFlow's occlusion maps are empty upstream
+    no_occlusion = torch.zeros_like(gt, dtype=torch.bool)
+    left_occluded = no_occlusion if occluded is None else plane(occluded).bool()
     terms = {"proposal_disp": proposal_loss(proposals, modes, max_disp),
-             "init": initial_distribution_loss(output["prob"], gt, no_occlusion, no_occlusion),
+             "init": initial_distribution_loss(output["prob"], gt, left_occluded, no_occlusion),
              "loss_disp": disparity_loss(output["disp_pred"] * 4, gt, max_disp)}
     for i, aux in enumerate(output.get("aux_outputs", [])):
         if "logits_pred" in aux:
@@ -126,10 +131,10 @@ def loss_terms(output: dict, disp: torch.Tensor, valid: torch.Tensor, super_pixe
 
 
 def nmrf_loss(output: dict, disp: torch.Tensor, valid: torch.Tensor, super_pixel_label: torch.Tensor | None,
-              max_disp: float = 192) -> torch.Tensor:
+              max_disp: float = 192, occluded: torch.Tensor | None = None) -> torch.Tensor:
     """The weighted sum of `loss_terms`; needs the left image's super-pixel labels (cropped with the sample)."""
     if super_pixel_label is None:
         raise TrainingError("NMRF's loss needs super_pixel_label (LSC super pixels of the left image); the trainer "
                             "supplies them for models with needs_superpixels = True")
-    terms = loss_terms(output, disp, valid, super_pixel_label, max_disp)
+    terms = loss_terms(output, disp, valid, super_pixel_label, max_disp, occluded)
     return sum(terms[k] * WEIGHTS[k] for k in terms)

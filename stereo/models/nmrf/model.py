@@ -43,6 +43,7 @@ class NMRF(nn.Module):
     """NMRF-Stereo with a Swin-T backbone (OpenStereo's NMRF-SwinT SceneFlow configuration)."""
 
     needs_superpixels = True  # the trainer passes `super_pixel_label` (LSC labels of the left crop) to `loss`
+    uses_occlusion = True     # ... and `occluded` (the left view's occluded GT pixels) where the dataset has them
     random_init_warning: str | None = None   # what training from scratch deviates from (set without backbone_weights)
 
     def __init__(self, num_proposals: int = 4, max_disp: int = 320, num_infer_layers: int = 5,
@@ -150,9 +151,10 @@ class NMRF(nn.Module):
         return out if self.training else out["disp"].unsqueeze(1)
 
     def loss(self, output: dict, disp: torch.Tensor, valid: torch.Tensor,
-             super_pixel_label: torch.Tensor | None = None) -> torch.Tensor:
-        """Upstream's weighted loss (`stereo.models.nmrf.loss`); supervision 0 < gt < `loss_max_disp`."""
-        return nmrf_loss(output, disp, valid, super_pixel_label, max_disp=self.loss_max_disp)
+             super_pixel_label: torch.Tensor | None = None, occluded: torch.Tensor | None = None) -> torch.Tensor:
+        """Upstream's weighted loss (`stereo.models.nmrf.loss`); supervision 0 < gt < `loss_max_disp`; `occluded`
+        (left view, None: none) leaves the initial-distribution term."""
+        return nmrf_loss(output, disp, valid, super_pixel_label, max_disp=self.loss_max_disp, occluded=occluded)
 
     def param_groups(self, lr: float, weight_decay: float) -> list[dict]:
         """Upstream's optimizer groups (`stereo.models.nmrf.optim`): no weight decay on relative-position tables."""
