@@ -3,6 +3,7 @@ command, shell completion (argcomplete's own protocol), `config show|check`, how
 experiment of a folder, and `status` (summary per kind, natural plan order, filters)."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -241,3 +242,24 @@ def test_config_show_never_prints_a_store_password(demo_folder, capsys):
     for extra in ([], ["--json"]):
         code, out, _ = _run(capsys, "--config", str(cfg), "config", "show", *extra)
         assert "s3cret" not in out and "db.example/stereo" in out
+
+
+def test_json_failure_is_one_object_on_stdout_and_an_unreachable_store_exits_1(tmp_path, capsys):
+    """`--json` promises one object on stdout: a failing command prints {"error", "exit"} (a user error, a bad
+    command line, an unreachable store); an unreachable store is exit status 1 as README and ARCHITECTURE say,
+    also when it is unreachable from the first connection."""
+    cfg = tiny_experiment(tmp_path, train=("alpha",), benchmarks=(("bench1", "eth3d"),),
+                          extra={"store": {"url": "postgresql+psycopg://u:pw-9x7Q@127.0.0.1:9/none",
+                                           "retry_seconds": 1}})
+    for args, code, words in ((["status"], 1, "unreachable"), (["rank"], 1, "unreachable"),
+                              (["--results", str(tmp_path / "none"), "report"], 2, "no store"),
+                              (["status", "--jsn"], 2, "did you mean --json")):
+        config = [] if "--results" in args else ["--config", str(cfg)]
+        with pytest.raises(SystemExit) if "--jsn" in args else contextlib.nullcontext() as stopped:
+            rc = main(config + args + ["--json"])
+        rc = stopped.value.code if "--jsn" in args else rc
+        out, err = capsys.readouterr()
+        assert rc == code, err
+        failure = json.loads(out)
+        assert failure["exit"] == code and words in failure["error"] and "pw-9x7Q" not in out + err
+        assert "Traceback" not in err

@@ -22,6 +22,7 @@ import sys
 from stereo.errors import StereoError
 
 _SKIP = {"common"}
+_LAST_ERROR: str | None = None   # argparse's last complaint (for the --json object of a bad command line)
 DESCRIPTION = ("Rank stereo training datasets by zero-shot generalisation (Stereo Anything, Guo et al.), train "
                "their cumulative mixes, store every result and render the paper's tables.")
 EPILOG = """\
@@ -61,6 +62,8 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str):
+        global _LAST_ERROR
+        _LAST_ERROR = f"{message}{suggestion(self, message)}"
         self.exit(2, f"{self.prog}: error: {message}{suggestion(self, message)}\n"
                      f"(`{self.prog} --help` lists what it accepts)\n")
 
@@ -174,7 +177,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    try:
+        args = parse_args(argv)
+    except SystemExit as exc:          # a bad command line: argparse said why on stderr
+        if exc.code == 2 and "--json" in words:
+            _json_failure(_LAST_ERROR or "bad command line", 2)
+        raise
     from orchestrator.secrets import RedactingStream, forget_passwords, register_url
     forget_passwords()
     register_url(getattr(args, "store", None))   # its password is masked in every message from here on
@@ -187,26 +196,39 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout, sys.stderr = streams
 
 
+def _json_failure(message: str, code: int) -> None:
+    """`--json` promises one object on stdout: a command that fails prints {"error", "exit"}."""
+    from orchestrator.cli.common import emit_json
+    emit_json({"error": message, "exit": code})
+
+
 def _run(args) -> int:
+    failure = None
     try:
         code = args.func(args)
     except StereoError as exc:
-        print(f"orchestrate: error: {exc}", file=sys.stderr)
         # an unreachable store is not the user's input: the work done so far is stored; run again later (the
         # store's module is looked up, not imported: a command that never opened a store pays nothing for it)
         engine = sys.modules.get("orchestrator.store.engine")
-        return 1 if engine is not None and isinstance(exc, engine.StoreUnavailable) else 2
+        failure = str(exc), 1 if engine is not None and isinstance(exc, engine.StoreUnavailable) else 2
     except KeyboardInterrupt:
-        print("orchestrate: interrupted", file=sys.stderr)
-        return 130
+        failure = "interrupted", 130
     except BrokenPipeError:            # `orchestrate status | head`: the reader left, nothing more to say
         sys.stderr.close()
         return 0
-    except Exception:                  # a bug: its traceback, printed through the redacting stderr
+    except Exception as exc:           # a bug: its traceback, printed through the redacting stderr
         import traceback
         traceback.print_exc()
-        return 1
-    return int(code or 0)
+        failure = f"internal error: {type(exc).__name__}: {exc}", 1
+    else:
+        return int(code or 0)
+    message, code = failure
+    if code != 1 or not message.startswith("internal error"):
+        print(f"orchestrate: {'error: ' if code != 130 else ''}{message}", file=sys.stderr)
+    if getattr(args, "json", False):
+        _json_failure(message, code)
+    return code
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -3,6 +3,7 @@ and the helpers every query module shares (conditional inserts, the change log, 
 from __future__ import annotations
 
 import functools
+import os
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -83,6 +84,21 @@ def finite(v):
     return f if f == f and f not in (float("inf"), float("-inf")) else None
 
 
+def usable_folder(folder: Path, what: str) -> Path:
+    """Create `folder` and prove a file can be written there: a folder that cannot hold files (`/proc/x`,
+    `/sys/kernel/x`, a read-only mount; `os.access` says yes to root) is a StoreError naming it (exit 2)."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise StoreError(f"cannot write {what} into {folder}: {exc.strerror or exc} (give --results DIR, or "
+                         f"--store URL, somewhere writable)") from None
+    return folder
+
+
 class StoreBase:
     """The connection and what every query module shares. Every public method runs in its own short transaction."""
 
@@ -95,7 +111,8 @@ class StoreBase:
             path = Path(url[len("sqlite:///"):])
             if not create and not path.exists():
                 raise StoreError(f"no store at {path} (nothing has been run with this --results/--store yet)")
-            path.parent.mkdir(parents=True, exist_ok=True)
+            if not path.exists():
+                usable_folder(path.parent, "the store")
         try:
             kwargs: dict[str, Any] = {"future": True, "hide_parameters": True}
             busy_timeout = min(busy_timeout, retry_seconds)   # SQLite's own wait is part of the retry window

@@ -23,7 +23,7 @@ from sqlalchemy.engine import Connection
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from orchestrator.secrets import redact
-from orchestrator.store.engine import StoreBase, StoreError, _sqlite_pragmas
+from orchestrator.store.engine import StoreBase, StoreError, _sqlite_pragmas, _transient, retrying
 from orchestrator.store.schema import Base
 
 SCHEMA_VERSION = 3          # meta.schema_version from the first Alembic revision on; revisions decide the rest
@@ -64,11 +64,14 @@ def _legacy_revision(version: int, tables: set[str]) -> str | None:
 class SchemaVersions(StoreBase):
     """Creation, version check and migration (mixed into `Store`)."""
 
+    @retrying   # a server that does not answer is retried like any later call, then StoreUnavailable (exit 1)
     def _check_schema(self, create: bool) -> None:
         for attempt in range(5):  # another orchestrator may be creating the same store right now
             try:
                 return self._check_schema_once(create)
             except DBAPIError as exc:  # OperationalError (SQLite), IntegrityError/ProgrammingError (PostgreSQL)
+                if _transient(exc, self.engine.dialect.name):
+                    raise
                 racing = any(w in str(exc) for w in ("already exists", "duplicate key"))
                 if not racing or attempt == 4:
                     raise StoreError(f"cannot open store {self.display_url}: {redact(str(exc.orig))}") from None
@@ -106,6 +109,8 @@ class SchemaVersions(StoreBase):
             with self.engine.connect() as conn:
                 tables, version, revision = self._versions(conn)
         except OperationalError as exc:
+            if _transient(exc, self.engine.dialect.name):
+                raise
             raise StoreError(f"cannot open store {self.display_url}: {redact(str(exc.orig))}") from None
         refusal = self._refusal(tables, version, revision)
         if refusal:
