@@ -108,3 +108,33 @@ def test_the_qualitative_figure_finds_the_left_image_of_every_prediction(local_d
     assert data.predictions
     assert all((p.benchmark, p.image) in data.left_images for p in data.predictions)
     assert all(path.is_file() for path in data.left_images.values())
+
+
+def test_the_demo_records_the_overrides_it_ran_with(tmp_path):
+    """`--set seed=1 demo` trains with seed 1 and writes seed 1 into demo.yaml: its own report and every later
+    command read the plan that ran (before, demo.yaml said seed 0 and the report found no result)."""
+    import yaml
+    results = tmp_path / "demo"
+    bad = orchestrate("--results", str(results), "--set", "seed=one", "demo", "--quick", "--quiet")
+    assert bad.returncode == 2 and "demo.yaml" in bad.stderr and "seed" in bad.stderr, bad.stderr[-2000:]
+    assert not (results / "demo.yaml").exists()
+    done = orchestrate("--results", str(results), "--set", "seed=1", "demo", "--quick", "--up-to", "1", "--quiet",
+                       "--json")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert json.loads(done.stdout)["report_exit"] == 0
+    written = (results / "demo.yaml").read_text()
+    assert yaml.safe_load(written)["seed"] == 1 and "--set seed=1" in written
+    status = orchestrate("--results", str(results), "status", "--json")
+    nodes = json.loads(status.stdout)["nodes"]
+    assert status.returncode == 0 and nodes and all(n["state"] == "done" for n in nodes)
+    assert orchestrate("--results", str(results), "report").returncode == 0
+
+
+@pytest.mark.parametrize("results", ["/proc/x", "/sys/kernel/x"])
+def test_a_results_folder_that_cannot_hold_files_is_refused_plainly(results, tmp_path):
+    from orchestrator_data import tiny_experiment
+    cfg = tiny_experiment(tmp_path, train=("alpha",), benchmarks=(("bench1", "eth3d"),))
+    for args in (["demo", "--quick"], ["--config", str(cfg), "rank"]):
+        done = orchestrate("--results", results, *args)
+        assert done.returncode == 2, done.stderr[-2000:]
+        assert "Traceback" not in done.stderr and f"cannot write" in done.stderr and results in done.stderr

@@ -79,14 +79,31 @@ def demo_config(corpus: dict, quick: bool, slots: int) -> dict:
     }
 
 
-def write_demo_config(results: Path, data: dict) -> Path:
+def recorded_overrides(overrides) -> tuple[list[str], list[str]]:
+    """(--set overrides demo.yaml records, those that serve this run only: `store`'s, as a URL may hold a
+    password, which is never written to a file)."""
+    runtime = [a for a in overrides if a.split("=", 1)[0].strip().split(".")[0] == "store"]
+    return [a for a in overrides if a not in runtime], runtime
+
+
+def write_demo_config(results: Path, data: dict, overrides=()) -> Path:
     """RESULTS/demo.yaml (rewritten only when it changes), and beside it the schema its first line names, so that
-    an editor completes and checks the demo's keys too."""
+    an editor completes and checks the demo's keys too. The --set `overrides` are written in (what ran is what
+    later commands read), validated first: a bad value is refused naming the key, nothing written."""
+    import copy
+    import shlex
+    from orchestrator.config import apply_override, parse_config
     from orchestrator.config.schema import SCHEMA_FILE, schema_comment, write_schema
-    write_schema(results / SCHEMA_FILE)
     path = results / DEMO_CONFIG
-    text = (schema_comment(SCHEMA_FILE) + "# written by `orchestrate demo`: procedural stand-ins, NOT the real "
-            "datasets\n" + yaml.safe_dump(data, sort_keys=False, allow_unicode=True))
+    kept = list(overrides)
+    for assignment in kept:
+        apply_override(data, assignment)
+    parse_config(copy.deepcopy(data), source=str(path), lines={}, base_dir=path.resolve().parent, path=path)
+    write_schema(results / SCHEMA_FILE)
+    text = schema_comment(SCHEMA_FILE) + "# written by `orchestrate demo`: procedural stand-ins, NOT the real datasets\n"
+    if kept:
+        text += "# with " + " ".join(f"--set {shlex.quote(a)}" for a in kept) + "\n"
+    text += yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
     if not path.is_file() or path.read_text() != text:
         path.write_text(text)
     return path
@@ -141,15 +158,17 @@ def run(args) -> int:
     from orchestrator.config import load_config_from_args
     from orchestrator.demo.corpus import build_demo_corpus
     from orchestrator.running.session import open_store, register_experiment
-    results = Path(args.results or "results")
-    results.mkdir(parents=True, exist_ok=True)
+    from orchestrator.store.engine import usable_folder
+    results = usable_folder(Path(args.results or "results"), "the demo's results")
     if not args.quiet:
         print(BANNER, file=sys.stderr)
     bar = None if args.quiet else (lambda it=None, total=None, desc="": progress(it, total=total, desc=desc))
     corpus = build_demo_corpus(results / "demo-data", quick=args.quick, progress=bar)
     slots = max(1, min(4, os.cpu_count() or 1))
-    config_path = write_demo_config(results, demo_config(corpus, args.quick, slots))
-    ns = argparse.Namespace(**{**vars(args), "config": str(config_path), "results": str(results)})
+    kept, runtime = recorded_overrides(getattr(args, "overrides", None) or ())
+    config_path = write_demo_config(results, demo_config(corpus, args.quick, slots), kept)
+    ns = argparse.Namespace(**{**vars(args), "config": str(config_path), "results": str(results),
+                               "overrides": runtime})
     config = load_config_from_args(ns)
     store = open_store(config)
     try:
