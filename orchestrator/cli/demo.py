@@ -100,7 +100,8 @@ def write_demo_config(results: Path, data: dict, overrides=()) -> Path:
         apply_override(data, assignment)
     parse_config(copy.deepcopy(data), source=str(path), lines={}, base_dir=path.resolve().parent, path=path)
     write_schema(results / SCHEMA_FILE)
-    text = schema_comment(SCHEMA_FILE) + "# written by `orchestrate demo`: procedural stand-ins, NOT the real datasets\n"
+    text = (schema_comment(SCHEMA_FILE) + "# written by `orchestrate demo`: procedural stand-ins, NOT the real "
+            "datasets\n")
     if kept:
         text += "# with " + " ".join(f"--set {shlex.quote(a)}" for a in kept) + "\n"
     text += yaml.safe_dump(data, sort_keys=False, allow_unicode=True)
