@@ -1,4 +1,4 @@
-"""`orchestrate report`: the paper's tables and figures from the store, in LaTeX, Markdown or JSON."""
+"""`orchestrate report`: the paper's tables and figures from the store, in LaTeX, Markdown, JSON or HTML."""
 from __future__ import annotations
 
 import argparse
@@ -17,21 +17,27 @@ against k, qualitative predictions (PNG; PDF as well for LaTeX).
 Markdown has no colours: a value lower than the baseline carries ▾ (green in the LaTeX), otherwise ▴ (red).
 The LaTeX index compiles standalone: cd OUT && pdflatex report.tex
 
+HTML is one self-contained file, OUT/report.html (figures, styles and script inline; it fetches nothing), to
+open in a browser or send: every table sorts by any column (click its header), every number shows the node
+that produced it (hover: run, node key, benchmark, metric, protocol; click: the node's entry at the end).
+It includes the bootstrap's rank probabilities (as --ci) unless --no-ci.
+
 Examples:
   orchestrate report --format latex
   orchestrate --results demo-results report --format markdown --out demo-results/reports
   orchestrate report --ci --boot 2000          # bootstrap intervals of the ranking
+  orchestrate report --format html --out /tmp/report   # one page: /tmp/report/report.html
 """
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "report", help="tables and figures of an experiment from the store (LaTeX, Markdown, JSON)",
+        "report", help="tables and figures of an experiment from the store (LaTeX, Markdown, JSON, HTML)",
         description="Render the experiment's tables and figures from the result store only (it never trains "
                     "or evaluates). Numbers are rounded once, here, to two decimals; missing results show as –.",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--format", default="markdown", metavar="FORMAT",
-                   help="latex, markdown or json (default: markdown)")
+                   help="latex, markdown, json or html (default: markdown)")
     p.add_argument("--out", default=None, help="output folder (default: RESULTS/reports/)")
     p.add_argument("--experiment", default=None,
                    help="experiment name (default: the configuration's, else the most recent in the store)")
@@ -40,6 +46,7 @@ def register(subparsers) -> None:
     p.add_argument("--ci", action="store_true",
                    help="bootstrap 95%% intervals of the means from the per-image metrics, each rank's "
                         "probability, and a flag (≈) on ranks the data cannot separate from the next")
+    p.add_argument("--no-ci", action="store_true", help="html: leave the bootstrap out (faster)")
     p.add_argument("--boot", type=int, default=1000, help="bootstrap resamples for --ci (default: 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default: 0)")
     p.add_argument("--runs", default=None, metavar="ROW1,ROW2",
@@ -57,6 +64,7 @@ def run(args) -> int:
         raise ReportError(f"unknown report format {args.format!r}; choose one of {', '.join(FORMATS)}")
     if args.boot < 10:
         raise ReportError(f"--boot {args.boot}: at least 10 resamples are needed")
+    ci = args.ci or (args.format == "html" and not args.no_ci)   # the page shows rank probabilities
     from orchestrator.cli._locate import locate
     located = locate(args)
     store, configured, results = located.open_store(), located.experiment, located.results
@@ -72,13 +80,13 @@ def run(args) -> int:
         if located.config is not None and experiment == configured:   # the rows of the current plan
             from orchestrator.results.current import current_results_here
             current = current_results_here(store, located.config, store.experiment(experiment).id, "report")
-        data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=args.ci,
+        data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=ci,
                                 predictions=not args.no_figures, current=current)
     finally:
         store.close()
     out = Path(args.out) if args.out else results / "reports"
     runs = [r.strip() for r in args.runs.split(",") if r.strip()] if args.runs else None
-    files = write_report(data, out, args.format, ci=args.ci, n_boot=args.boot, seed=args.seed,
+    files = write_report(data, out, args.format, ci=ci, n_boot=args.boot, seed=args.seed,
                          with_figures=not args.no_figures, runs=runs)
     if args.json:
         emit_json({"experiment": data.experiment, "format": args.format, "index": str(files.index),

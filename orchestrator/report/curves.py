@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.report.table import Cell, Row, Table, text_cell
+from orchestrator.report.table import Cell, Origin, Row, Table, text_cell
 from orchestrator.results.stored import headline
 
 
@@ -26,6 +26,7 @@ class Curve:
     iters: int                      # the full schedule
     points: list[tuple[int, dict[str, float | None]]] = field(default_factory=list)
     k: int | None = None
+    nodes: dict[int, str] = field(default_factory=dict)  # iteration -> key of the node evaluated there
 
     def mean(self, benchmarks: list[str], i: int = -1) -> float | None:
         values = [self.points[i][1].get(b) for b in benchmarks]
@@ -77,11 +78,13 @@ def load_curves(store, exp, benchmarks: list[str], rows, models: set[str] | None
         c = curve(spec["segment_of"], link.label.rsplit("@", 1)[0], "mix" if link.k is not None else "single",
                   link.k, int(spec["schedule"]["iters"]))
         c.points.append((int(spec["stop_at"]), values[link.node_key]))
+        c.nodes[int(spec["stop_at"])] = link.node_key
     for r in rows:
         if r.node in curves and r.node in values:
             c = curves[r.node]
             c.name = r.name
             c.points.append((c.iters, values[r.node]))
+            c.nodes[c.iters] = r.node
     for c in curves.values():
         c.points.sort(key=lambda p: p[0])
     return order_curves(list(curves.values()), benchmarks)
@@ -95,9 +98,11 @@ def curves_table(data) -> Table | None:
     rows = []
     for c in data.curves:
         for i, (n, metrics) in enumerate(c.points):
+            def origin(b, n=n):
+                return Origin(c.name if n == c.iters else f"{c.name}@{n}", c.nodes.get(n), b, iteration=n)
             rows.append(Row([text_cell(c.name if i == 0 else ""), Cell(value=float(n), digits=0),
-                             Cell(value=n / c.iters), *[Cell(value=metrics.get(b)) for b in bench],
-                             Cell(value=c.mean(bench, i))], rule_before=i == 0 and bool(rows)))
+                             Cell(value=n / c.iters), *[Cell(value=metrics.get(b), origin=origin(b)) for b in bench],
+                             Cell(value=c.mean(bench, i), origin=origin(None))], rule_before=i == 0 and bool(rows)))
     return Table(key="learning_curves", caption="Learning curves: zero-shot error at each evaluated iteration of "
                  "the fine-tunes and mixes (final ranking order; a run stopped early ends where it stopped)",
                  columns=["Run", "Iteration", "Fraction", *[data.label(b) for b in bench], "Mean"],

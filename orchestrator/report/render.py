@@ -6,12 +6,13 @@ without any result, an unknown format) raises `ReportError` before anything is w
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from stereo.errors import StereoError
 
-from orchestrator.report import jsonout, latex, markdown
+from orchestrator.report import html, jsonout, latex, markdown
 from orchestrator.report.budget_table import budget_table
 from orchestrator.report.confidence import single_table_bootstrap
 from orchestrator.report.curves import curves_table, learning_curves
@@ -20,9 +21,9 @@ from orchestrator.report.model import ReportData
 from orchestrator.report.table import Table
 from orchestrator.report.tables import group_tables, methods_table, mix_table, single_table, strategy_table
 
-FORMATS = ("latex", "markdown", "json")
+FORMATS = ("latex", "markdown", "json", "html")
 _SUFFIX = {"latex": ".tex", "markdown": ".md", "json": ".json"}
-_INDEX = {"latex": "report.tex", "markdown": "report.md", "json": "report.json"}
+_INDEX = {"latex": "report.tex", "markdown": "report.md", "json": "report.json", "html": "report.html"}
 
 
 class ReportError(StereoError):
@@ -88,14 +89,23 @@ def build_figures(data: ReportData, out_dir: Path, formats: tuple[str, ...],
 
 def write_report(data: ReportData, out_dir, fmt: str = "markdown", *, ci: bool = False, n_boot: int = 1000,
                  seed: int = 0, with_figures: bool = True, runs: list[str] | None = None) -> ReportFiles:
-    """Render `data` into `out_dir` in `fmt`; returns the paths written (index, tables, figures)."""
+    """Render `data` into `out_dir` in `fmt`; returns the paths written (index, tables, figures).
+
+    "html" writes one self-contained page (report.html: tables, figures inlined, the nodes behind the numbers)."""
     check(data, fmt, runs if with_figures else None)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tables = build_tables(data, ci=ci, n_boot=n_boot, seed=seed)
+    title = f"Experiment {data.experiment} (protocol {data.protocol})"
+    if fmt == "html":
+        with tempfile.TemporaryDirectory(prefix="report-figures-") as tmp:   # inlined, then gone
+            figs = build_figures(data, Path(tmp), ("png",), runs) if with_figures else []
+            page = html.render_document(title, data, tables, figs)
+        files = ReportFiles(index=out_dir / _INDEX[fmt])
+        files.index.write_text(page, encoding="utf-8")
+        return files
     formats = {"latex": ("pdf", "png"), "markdown": ("png",), "json": ("png",)}[fmt]
     figs = build_figures(data, out_dir, formats, runs) if with_figures else []
-    title = f"Experiment {data.experiment} (protocol {data.protocol})"
     files = ReportFiles(index=out_dir / _INDEX[fmt], figures=[p for p, _ in figs])
     rendered = []
     for t in tables:

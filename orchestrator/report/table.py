@@ -13,13 +13,26 @@ TICK = "✓"
 NO = "—"  # a metadata flag that is false (the paper's dash)
 
 
+@dataclass(frozen=True)
+class Origin:
+    """Where a number comes from, for renderers that can show it (HTML): the run (a result row's name), its
+    node key when measured, the benchmark (None: the mean over the benchmarks), the source of an imported row,
+    and the training iteration of a learning-curve point."""
+
+    run: str
+    node: str | None = None
+    benchmark: str | None = None
+    source: str | None = None
+    iteration: int | None = None
+
+
 @dataclass
 class Cell:
     """One table cell. A number (`value`, rendered with two decimals) or a text; styles are flags.
 
     color: "better" (lower than the baseline: green) or "worse" (red). delta: a change rendered as a red
     arrow and magnitude. interval: a (low, high) confidence interval shown after the value. mark: a suffix
-    such as "*" (imported) or "≈" (rank not separable from the next).
+    such as "*" (imported) or "≈" (rank not separable from the next). origin: the run/node behind the number.
     """
 
     value: float | None = None
@@ -31,6 +44,7 @@ class Cell:
     interval: tuple[float, float] | None = None
     mark: str = ""
     digits: int = 2
+    origin: Origin | None = None
 
     @property
     def missing(self) -> bool:

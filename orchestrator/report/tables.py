@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from orchestrator.report.model import ReportData, ResultRow
-from orchestrator.report.table import MISSING, Cell, Row, Table, fmt, flag_cell, mark_best, text_cell
+from orchestrator.report.table import MISSING, Cell, Origin, Row, Table, fmt, flag_cell, mark_best, text_cell
 
 IMPORTED_MARK = "*"
 STRATEGY_MARK = "†"
@@ -53,7 +53,10 @@ def _imported_note(rows: list[ResultRow]) -> list[str]:
 
 
 def _metric_cells(row: ResultRow, benchmarks: list[str]) -> list[Cell]:
-    return [Cell(value=row.value(b)) for b in benchmarks] + [Cell(value=row.mean(benchmarks))]
+    def origin(b):
+        return Origin(row.name, row.node, b, (row.source or "an external source") if row.imported else None)
+    return [Cell(value=row.value(b), origin=origin(b)) for b in benchmarks] + \
+        [Cell(value=row.mean(benchmarks), origin=origin(None))]
 
 
 def _name(text: str, row: ResultRow) -> Cell:
