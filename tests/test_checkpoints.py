@@ -237,3 +237,30 @@ def test_a_pretrain_checkpoint_of_another_model_is_refused_before_anything_runs(
     config = tiny_experiment(tmp_path, name="junk", extra={"pretrain": {"label": "SF", "checkpoint": str(junk)}})
     assert main(["--config", str(config), "rank"]) == 2
     assert "pretrain.checkpoint: checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("layout", ["state_dict", "openstereo", "stereo-variant"])
+def test_a_pretrain_checkpoint_whose_keys_or_shapes_do_not_fit_is_refused_before_anything_runs(tmp_path, capsys,
+                                                                                                layout):
+    """A plain state dict (no model name recorded) of another model, an OpenStereo file of another variant, and
+    our own file of the same model with other widths: exit 2 naming the key, nothing stored or started."""
+    other = create_model("corr2d-l", **TINY).state_dict()
+    path = tmp_path / f"{layout}.pt"
+    if layout == "state_dict":
+        torch.save(other, path)
+    elif layout == "openstereo":
+        openstereo_file(path, other, ddp=True)
+    else:
+        save_checkpoint(path, create_model("corr2d-s", **dict(TINY, feat=24)))
+    config = tiny_experiment(tmp_path, extra={"model": {"name": "corr2d-s", "args": TINY},
+                                              "pretrain": {"label": "SF", "checkpoint": str(path)}})
+    assert main(["--config", str(config), "rank"]) == 2
+    err = capsys.readouterr().err
+    assert f"pretrain.checkpoint {path}" in err and "does not fit the configured model 'corr2d-s'" in err, err
+    assert ("missing keys" in err or "unexpected keys" in err or "shape mismatches" in err) and "Traceback" not in err
+    assert not (tmp_path / "results" / "runs").exists() and not (tmp_path / "results" / "experiments.db").exists()
+    good = tmp_path / "good.pt"
+    torch.save(create_model("corr2d-s", **TINY).state_dict(), good)        # the same file of the right model
+    config = tiny_experiment(tmp_path, name="good", extra={"model": {"name": "corr2d-s", "args": TINY},
+                                                           "pretrain": {"label": "SF", "checkpoint": str(good)}})
+    assert main(["--config", str(config), "rank", "--dry-run"]) == 0

@@ -223,22 +223,28 @@ class Planner:
         return self._training("pretrain", f"pretrain:{label}", [ds], None, role="baseline", label=label)
 
     def _check_pretrain_checkpoint(self, ckpt: Path) -> None:
-        """A given pretrain checkpoint must hold the configured model (checked by name, before anything runs;
-        the file is read as data only). Foreign layouts record no name: their keys are checked when loaded."""
+        """A given pretrain checkpoint must hold the configured model: its recorded name when it has one, and
+        in any layout (also a plain state dict) its keys and shapes, checked before anything runs. The file is
+        read as data only, its tensors mapped rather than loaded."""
         if self.model.external:
             return
         from stereo.models import canonical_name
-        from stereo.models.checkpoint import recorded_model
+        from stereo.models.checkpoint import detect_layout, model_mismatch, read_file
         where = (f"models[{self.config.models.index(self.model)}].pretrain.checkpoint"
                  if self.model.pretrain_checkpoint else "pretrain.checkpoint")
         configured = self.model.target or self.model.name
         try:
-            recorded = recorded_model(ckpt)
+            layout, state, recorded = detect_layout(read_file(ckpt, mmap=True), ckpt)
+            problem = None if recorded is not None and recorded != canonical_name(configured)[0] else \
+                model_mismatch(state, configured, dict(self.model.args))
         except StereoError as exc:
             raise ConfigError(f"{where}: {exc}", source=str(self.config.path), key=where) from None
         if recorded is not None and recorded != canonical_name(configured)[0]:
             raise ConfigError(f"{where} {ckpt} holds model {recorded!r}, not the configured {configured!r}",
                               source=str(self.config.path), key=where)
+        if problem:
+            raise ConfigError(f"{where} {ckpt} ({layout} layout) does not fit the configured model {configured!r}: "
+                              f"{problem}", source=str(self.config.path), key=where)
 
     def finetune(self, ds: DatasetConfig, init: PlanNode) -> PlanNode:
         return self._training("finetune", f"finetune:{ds.label}", [ds], init, role="single", label=ds.name)

@@ -117,10 +117,10 @@ def _load_failure(kind: str, found: str, exc: Exception) -> str:
     return f"truncated, corrupt): found {found} that torch cannot read ({type(exc).__name__})"
 
 
-def read_file(path, map_location: str | torch.device = "cpu") -> Any:
+def read_file(path, map_location: str | torch.device = "cpu", mmap: bool = False) -> Any:
     """`torch.load(weights_only=True)` of any checkpoint. A missing file, or one that is not a checkpoint
     (empty, text, neither zip nor pickle, truncated, holding code objects) → one-line ModelError: the file, what
-    was found, what is expected."""
+    was found, what is expected. `mmap`: a zip-format file's tensors stay on disk until touched."""
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"checkpoint {path} does not exist")
@@ -129,7 +129,7 @@ def read_file(path, map_location: str | torch.device = "cpu") -> Any:
         problem = "empty" if kind == "empty" else "not a zip/pickle"
         raise ModelError(f"checkpoint {path} cannot be read as weights ({problem}): found {found}; {EXPECTED}")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap and kind == "zip")
     except Exception as exc:  # torch raises many types for truncated / foreign / code-carrying files
         raise ModelError(f"checkpoint {path} cannot be read as weights ({_load_failure(kind, found, exc)}; "
                          f"{EXPECTED}") from None
@@ -224,6 +224,20 @@ def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: str =
     model.load_state_dict(fits, strict=False)
     print(f"{source}: partial load: {partial_summary(len(fits), len(own), report)}", file=sys.stderr)
     return model
+
+
+def model_mismatch(state: dict[str, torch.Tensor], model_name: str, model_args: dict | None = None) -> str | None:
+    """What keeps `state` from loading strictly into `model_name(**model_args)` (None when it fits), the model
+    built on the meta device (no memory for its weights) where its code allows; init-only arguments dropped."""
+    args = {k: v for k, v in (model_args or {}).items() if k not in INIT_ONLY_ARGS}
+    try:
+        with torch.device("meta"):
+            own = create_model(model_name, **args).state_dict()
+    except ModelError:
+        raise
+    except Exception:   # a model whose construction computes with tensors: build it for real
+        own = create_model(model_name, **args).state_dict()
+    return strict_mismatch(own, state)
 
 
 def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
