@@ -6,7 +6,8 @@ Rules (docs/ARCHITECTURE.md, "The map"):
 - `stereo` never imports `orchestrator`, and inside `orchestrator` a room imports only the rooms below it
   (`ROOMS`);
 - an import of a project module inside a function defers a heavy library: the module it names loads (at module
-  level, itself or through what it imports) one of `HEAVY` that the importing module does not load already.
+  level, itself or through what it imports) one of `HEAVY` that the importing module does not load already;
+  a library imported inside a function is one of `HEAVY` (or optional: an extra), or says why in a comment.
   Exceptions: the command modules of `orchestrator.cli` (the parser is built from every one of them, so each
   command imports what it calls inside its function: `orchestrate --help` and shell completion load nothing
   else), and the few pairs in `ALLOWED`, each with its reason.
@@ -75,6 +76,7 @@ class Import:
     line: int
     local: bool         # inside a function
     project: bool
+    commented: bool = False   # a comment on its line or the line above (its reason)
 
 
 def module_files(root: Path = ROOT, packages=PACKAGES) -> dict[str, Path]:
@@ -101,6 +103,11 @@ def read_imports(modules: dict[str, Path], packages=PACKAGES) -> list[Import]:
     out = []
     for name, path in modules.items():
         is_package = path.name == "__init__.py"
+        lines = path.read_text().splitlines()
+
+        def commented(node) -> bool:
+            above = lines[node.lineno - 2].strip() if node.lineno > 1 else ""
+            return any("#" in line for line in lines[node.lineno - 1:node.end_lineno]) or above.startswith("#")
 
         def visit(node, local: bool) -> None:
             for child in ast.iter_child_nodes(node):
@@ -122,7 +129,7 @@ def read_imports(modules: dict[str, Path], packages=PACKAGES) -> list[Import]:
                     project = target.split(".")[0] in packages
                     resolved = _project_module(target, modules) if project else target.split(".")[0]
                     if resolved and resolved != name:
-                        out.append(Import(name, resolved, child.lineno, inside, project))
+                        out.append(Import(name, resolved, child.lineno, inside, project, commented(child)))
         with warnings.catch_warnings():   # a module's own invalid escapes are its tests' business
             warnings.simplefilter("ignore", SyntaxWarning)
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -258,6 +265,13 @@ def upward_imports(imports: list[Import], modules) -> list[str]:
     return out
 
 
+def local_library_faults(imports: list[Import], modules) -> list[str]:
+    return [f"{modules[i.importer].relative_to(ROOT)}:{i.line}: `{i.target}` inside a function is not heavy: import it "
+            f"at the top, or say why in a comment" for i in imports
+            if i.local and not i.project and i.target not in HEAVY and not i.commented
+            and not i.importer.startswith(LAZY_ROOMS + tuple(PENDING))]
+
+
 def describe(cycle: list[Import], modules) -> str:
     return " → ".join(f"{imp.importer} ({modules[imp.importer].relative_to(ROOT)}:{imp.line}"
                       f"{', in a function' if imp.local else ''})" for imp in cycle) + f" → {cycle[0].importer}"
@@ -328,6 +342,12 @@ def test_function_local_imports_of_project_modules_defer_a_heavy_library():
     assert len(modules) > 100 and any(i.importer == "orchestrator.running.scheduler"
                                       and i.target == "orchestrator.store" for i in imports)
     faults = local_import_faults(imports, modules)
+    assert not faults, "\n".join(faults)
+
+
+def test_function_local_imports_of_libraries_are_heavy_or_give_their_reason():
+    modules = module_files()
+    faults = local_library_faults(read_imports(modules), modules)
     assert not faults, "\n".join(faults)
 
 

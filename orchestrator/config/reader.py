@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shlex
 from pathlib import Path
 from typing import Iterable
 
@@ -69,7 +70,6 @@ class Reader:
         return p if p.is_absolute() else (self.base_dir / p)
 
     def command(self, value, path) -> tuple[str, ...]:
-        import shlex
         if isinstance(value, str):
             try:
                 parts = shlex.split(value)

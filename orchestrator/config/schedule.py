@@ -2,6 +2,8 @@
 its gradient clipping."""
 from __future__ import annotations
 
+import dataclasses
+
 from orchestrator.config.errors import fmt_path
 from orchestrator.config.keys import Key, Section
 from orchestrator.config.model import CLIP_MODES, DEFAULT_CLIP, ScheduleConfig
@@ -25,8 +27,7 @@ _CLIP_ARGS = ("clip_mode", "clip_value", "max_norm")
 
 def _training_options() -> dict:
     """`args` may name any other field of `stereo.train.TrainConfig` (checked before a run starts)."""
-    import dataclasses
-    from stereo.train import TrainConfig
+    from stereo.train import TrainConfig  # torch: the configuration loads without it
     names = [f.name for f in dataclasses.fields(TrainConfig)
              if f.name not in RESERVED_ARGS and f.name not in SCHEDULE_OWN_KEYS]
     return {"propertyNames": {"enum": names}}

@@ -7,6 +7,7 @@ Per-image metrics (for `--ci`) and prediction files (for the qualitative figure)
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -99,8 +100,7 @@ def describe_ranking(ranking) -> str | None:
     """How a report names a stored ranking: id, source, time and what it ranked by."""
     if ranking is None:
         return None
-    import time as _time
-    when = _time.strftime("%Y-%m-%d %H:%M UTC", _time.gmtime(ranking.created_at))
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(ranking.created_at))
     basis = (ranking.basis or {}).get("benchmarks") or {}
     by = ", ".join(f"{b}: {v['metric']}" for b, v in basis.items())
     protocols = sorted({v["protocol"] for v in basis.values()})

@@ -25,6 +25,7 @@ else the newest `*.pt|*.pth|*.ckpt|*.tar|checkpoint*` file directly in {out}.
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import signal
 import string
@@ -77,7 +78,6 @@ def _tail(log: Path, lines: int = LOG_TAIL_LINES) -> str:
 def _set_parent_death_signal() -> None:
     """Linux: the command dies with the job process that started it (no orphaned trainer after a kill)."""
     try:
-        import ctypes
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass

@@ -9,8 +9,11 @@ checkpoints it found, which shows whether a run resumed or started from scratch.
 """
 from __future__ import annotations
 
+import ctypes
+import dataclasses
 import json
 import os
+import shutil
 import signal
 import socket
 import sys
@@ -101,7 +104,6 @@ def continue_from(checkpoint: str, run_dir: Path) -> None:
     """Start this run folder from an earlier segment's checkpoint (orchestrator.planning.segments): linked in as
     `last.pt` unless the folder already holds a checkpoint as far or further on. Checkpoints are replaced by
     rename, never rewritten in place, so a hard link never changes the segment's own file."""
-    import shutil
     import torch
     from stereo.train import FINAL, LAST
     src = Path(checkpoint)
@@ -141,7 +143,6 @@ def train_node(spec: dict, run_dir: Path) -> dict:
         checkpoint = run_external_training(model, dataset, Path(init) if init else None, int(schedule["iters"]),
                                            run_dir, seed=int(spec.get("seed", 0)))
         return {"checkpoint": str(checkpoint), "iters": int(schedule["iters"]), "external": True}
-    import dataclasses
     from stereo.train import TrainConfig, train
     allowed = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(schedule) - allowed)
@@ -222,7 +223,6 @@ def _die_with_parent() -> None:
     if not parent or not sys.platform.startswith("linux"):
         return
     try:
-        import ctypes
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
     except OSError:
         return
@@ -230,7 +230,7 @@ def _die_with_parent() -> None:
 
 def _lock(run_dir: Path):
     """An exclusive lock on the run folder, held until the process ends (waits for a dying predecessor)."""
-    import fcntl
+    import fcntl  # POSIX only: the run folder's lock
     fh = open(run_dir / ".lock", "w")
     fcntl.flock(fh, fcntl.LOCK_EX)
     return fh

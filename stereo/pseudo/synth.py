@@ -9,11 +9,13 @@ choice of an image (its scale s, its background for `random` fill) comes from a 
 """
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import inspect
 import json
 import math
 import multiprocessing
+import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -171,8 +173,6 @@ _CTX: _Context | None = None
 def _die_with_parent() -> None:
     """Linux: a pool worker gets SIGKILL when the synthesising process dies (no orphans after a kill)."""
     try:
-        import ctypes
-        import signal
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass

@@ -10,17 +10,18 @@ orchestrator, and its children with it (parent-death signals).
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import select
 import signal
 import sys
+import traceback
 
 
 def _die_with_parent() -> None:
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
         except OSError:
             pass
@@ -75,7 +76,6 @@ def _child(request: dict) -> None:
         from orchestrator.running import jobs
         code = jobs.main([request["run_dir"]])
     except BaseException:  # the job's own errors are in result.json; this is a failure to become the job
-        import traceback
         traceback.print_exc()
     finally:
         try:

@@ -8,6 +8,7 @@ killed orchestrator never leaves a training running that a restarted one would r
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import queue
@@ -53,7 +54,6 @@ def _parent_death_signal() -> None:
     """In a child before exec: receive SIGTERM when the orchestrator dies (Linux)."""
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
         except OSError:
             pass
