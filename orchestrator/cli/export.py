@@ -57,7 +57,7 @@ def export_table(store, experiment, current=None) -> dict:
     """The export object (see the module docstring) for one stored experiment; with `current`
     (`orchestrator.results.current.current_results`) the measured rows are the current configuration's plan, with the
     headline by the configured metric, and custom runs are added from the experiment's links."""
-    from orchestrator.planning.plan import MODEL_ROLES
+    from orchestrator.planning.graph import MODEL_ROLES
     from orchestrator.results.ranking import mean_of
     benchmarks = list(experiment.benchmarks)
     evaluations = experiment_evaluations(store, experiment)

@@ -19,7 +19,7 @@ from typing import Sequence
 
 from orchestrator.config import ConfigError, DatasetConfig, ExperimentConfig, ModelConfig, key_path
 from orchestrator.planning.graph import (KINDS, MODEL_ROLES, TRAINING_KINDS, Plan, PlanNode,  # noqa: F401
-                                         content_key, critical_path)  # the graph's types, by their old address too
+                                         content_key, critical_path)  # also named here (tests, older callers)
 from orchestrator.planning.segments import add_segments
 from stereo.errors import StereoError
 

@@ -24,7 +24,8 @@ from orchestrator.planning.plan import check_runnable
 from orchestrator.planning.segments import SEGMENT, evaluations_of, segment_iterations, segment_key, subplan
 from orchestrator.results.ranking import Candidate, rank
 from orchestrator.results.stored import headline, image_values, measured_candidates
-from orchestrator.running.scheduler import execute, reset_nodes, summarize
+from orchestrator.running.scheduler import execute, summarize
+from orchestrator.running.states import reset_nodes
 from orchestrator.stats import finite, replicate_means
 from orchestrator.store import DONE
 

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from orchestrator.config.errors import key_path, line_of
-from orchestrator.planning.plan import KINDS, TRAINING_KINDS, Plan, critical_path
+from orchestrator.planning.graph import KINDS, TRAINING_KINDS, Plan, critical_path
 from orchestrator.running.executors.local import local_resources
 from orchestrator.running.timings import closest, scale, timings
 from orchestrator.store import DONE, FAILED

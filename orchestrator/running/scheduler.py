@@ -25,11 +25,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from orchestrator.planning.plan import Plan, PlanNode, check_runnable, code_version, critical_path
-from orchestrator.running.display import Display, format_seconds, last_log_record  # noqa: F401  (also named here)
+from orchestrator.planning.graph import Plan, PlanNode, critical_path
+from orchestrator.planning.plan import check_runnable, code_version
+from orchestrator.running.display import Display, format_seconds
 from orchestrator.running.executors import create_executor
 from orchestrator.running.executors.base import Executor, Job, JobState, Task, read_result
-from orchestrator.running.states import StateView, new_owner, reset_nodes  # noqa: F401  (also named here)
+from orchestrator.running.states import StateView, new_owner, reset_nodes
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, Store, StoreUnavailable
 from stereo.errors import StereoError
 
