@@ -2,8 +2,9 @@
 
 Layers, each one concern: `model` (the plain `ReportData` a report shows) ← `load` (filled from the store);
 `tables` / `datasets_table` (format-neutral `table.Table`s: ordering, ranks, colours, best/second) →
-`latex` / `markdown` / `jsonout` / `html` (spelling only; html: one self-contained page); `figures` (matplotlib); `confidence` (bootstrap);
-`imported` (CSV of published results); `render.write_report` ties them together for the CLI.
+`latex` / `markdown` / `jsonout` / `html` (spelling only; html: one self-contained page); `figures` (matplotlib);
+`confidence` (the single-dataset table's bootstrap, over `orchestrator.stats`); `imported` (CSV of published
+results); `render.write_report` ties them together for the CLI.
 """
 from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow, RowGroup
 
