@@ -180,7 +180,8 @@ evaluation:
 
 executor:
   kind: local        # or slurm (see the README)
-  gpus: 8            # per training run (DDP); 0 trains on the CPU
+  # gpus: 8          # per training run (DDP); default: every GPU of this machine (0 without any: the CPU, in
+                     # slots of 2+ threads); on Slurm default 1. 0 trains on the CPU even where GPUs are
   lease_seconds: 120
 
 store:

@@ -108,14 +108,29 @@ def test_slurm_typo_is_refused_with_the_local_executor(tmp_path, capsys):
 
 
 def test_every_missing_root_at_once_under_its_key_path(tmp_path, capsys):
+    """Several missing roots: one per line (issue 17), then the two ways on; nothing stored or started."""
     cfg = tiny_experiment(tmp_path, train=("alpha", "beta"))
-    err = refused(capsys, tmp_path, cfg, "--set", "pretrain.dataset.root=/nope/sf", "--set", "train.beta.root=/nope/b",
-                  "--set", "benchmarks.bench2.root=/nope/m", "rank", "--quiet")
+    capsys.readouterr()
+    code = main(["--config", str(cfg), "--set", "pretrain.dataset.root=/nope/sf", "--set", "train.beta.root=/nope/b",
+                 "--set", "benchmarks.bench2.root=/nope/m", "rank", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert not (tmp_path / "results" / "experiments.db").exists() and not (tmp_path / "results" / "runs").exists()
     lines = {key: line_of(cfg, text) for key, text in (("pretrain", "root:"), ("beta", "root:"))}
-    assert "3 dataset roots do not exist: " in err
-    assert f"pretrain.dataset.root (line {lines['pretrain']}): /nope/sf" in err
-    assert "train[1].root (line" in err and ": /nope/b" in err and "benchmarks[1].root (line" in err
-    assert ": /nope/m" in err
+    out = err.strip().splitlines()
+    assert out[0].startswith("orchestrate: error: ") and out[0].endswith("3 dataset roots do not exist:")
+    assert out[1] == f"  pretrain.dataset.root (line {lines['pretrain']}): /nope/sf"
+    assert out[2].startswith("  train[1].root (line") and out[2].endswith(": /nope/b")
+    assert out[3].startswith("  benchmarks[1].root (line") and out[3].endswith(": /nope/m")
+    assert out[4].startswith("Two ways on: edit these roots in ") and "`orchestrate demo`" in out[4]
+    # after a demo in the same results folder the second way is the demo's configuration
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "demo.yaml").write_text("experiment: x\n")
+    capsys.readouterr()
+    assert main(["--config", str(cfg), "--set", "pretrain.dataset.root=/nope/sf", "--set", "train.beta.root=/nope/b",
+                 "rank", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert f"continue the demo with `--config {tmp_path / 'results' / 'demo.yaml'}`" in err
 
 
 def eth3d_experiment(base: Path, **extra) -> Path:

@@ -116,15 +116,15 @@ def _store_nodes(url: str, experiment: str) -> None:
     nodes += [{"key": f"e{i}", "kind": "evaluate", "name": f"eval:MIX{k}@eth3d", "spec": {}, "deps": [f"m{k}"],
                "role": "eval", "label": f"MIX{k}@eth3d", "datasets": ["a"]} for i, k in enumerate((10, 9))]
     store.add_nodes(nodes, exp)
-    import orchestrator.store as store_module
+    from sqlalchemy import update
+    from orchestrator.store.schema import Node
     for key, state in (("p0", "done"), ("m1", "done"), ("m2", "failed"), ("m10", "running")):
         assert store.claim(key, "test", 600)
         if state != "running":
             store.finish(key, "test", state, result={}, error="boom\nsecond line" if state == "failed" else None)
     with store.session() as s:   # durations as if measured: pretrain 10 it in 5 s, mix:1 20 it in 10 s
-        s.execute(store_module.update(store_module.Node).where(store_module.Node.key.in_(["p0", "m1"]))
-                  .values(seconds=5.0))
-        s.execute(store_module.update(store_module.Node).where(store_module.Node.key == "m1").values(seconds=10.0))
+        s.execute(update(Node).where(Node.key.in_(["p0", "m1"])).values(seconds=5.0))
+        s.execute(update(Node).where(Node.key == "m1").values(seconds=10.0))
     store.close()
 
 
@@ -139,15 +139,22 @@ def demo_folder(tmp_path):
 
 
 def test_every_command_finds_the_demo_experiment_of_the_folder(demo_folder):
-    status = _cli("status", "--json", cwd=demo_folder)
-    assert status.returncode == 0, status.stderr
-    assert json.loads(status.stdout)["experiment"] == "demo-x"
+    """One rule for every command (issue 17): experiments.yaml here means the paper's experiment, for `status`
+    as for `rank`; the demo is --config results/demo.yaml or --results results, which the refusal names."""
+    here = _cli("status", "--json", cwd=demo_folder)
+    assert here.returncode == 2 and here.stderr.startswith("configuration: experiments.yaml")
+    assert "it holds 'demo-x'" in here.stderr and "choose the demo with --config" in here.stderr
+    for options in (["--config", "results/demo.yaml"], ["--results", "results"]):
+        status = _cli(*options, "status", "--json", cwd=demo_folder)
+        assert status.returncode == 0, status.stderr
+        assert json.loads(status.stdout)["experiment"] == "demo-x"
+        assert status.stderr.splitlines()[0].startswith("configuration: results/demo.yaml (")
+        logs = _cli(*options, "logs", "mix:2", cwd=demo_folder)
+        assert logs.returncode == 0 and "boom" in logs.stderr
+        shown = _cli(*options, "config", "show", "--json", cwd=demo_folder)
+        assert json.loads(shown.stdout)["config"]["experiment"] == "demo-x"
     inside = _cli("status", "--json", cwd=demo_folder / "results")          # from inside the results folder
     assert inside.returncode == 0 and json.loads(inside.stdout)["experiment"] == "demo-x"
-    logs = _cli("logs", "mix:2", cwd=demo_folder)
-    assert logs.returncode == 0 and "boom" in logs.stderr
-    shown = _cli("config", "show", "--json", cwd=demo_folder)
-    assert json.loads(shown.stdout)["config"]["experiment"] == "demo-x"
 
 
 def test_nothing_here_names_what_it_looked_for_and_the_command_that_makes_it(tmp_path):

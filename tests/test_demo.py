@@ -37,6 +37,12 @@ def local_demo(tmp_path_factory) -> Path:
     outcome = json.loads(done.stdout)
     assert len(outcome["ranking"]) == 11 and [m["k"] for m in outcome["mixes"]] == list(range(1, 12))
     assert "STAND-INS" in done.stderr
+    lines = done.stderr.splitlines()   # issue 17: the configuration first; no bare or repeated progress lines
+    assert lines[0] == f"configuration: {results / 'demo.yaml'} (written by the demo; experiment 'stereo-anything-demo-quick')"
+    assert not any(line.startswith("stats ") for line in lines)
+    summaries = [line for line in lines if "nodes done" in line]
+    assert len(summaries) == len(set(summaries)) == 2 and summaries[0].startswith("rank: ")
+    assert outcome["report"] == str(results / "reports" / "report.md")
     return results
 
 

@@ -1,17 +1,24 @@
-"""Which experiment a folder holds: one rule for every command that reads results (status, logs, export,
-report, import, config show).
+"""Which configuration a command uses, and which experiment a folder holds: ONE rule for every command (rank,
+mix, status, logs, export, report, import, config show/check, train, evaluate, datasets, cancel, models bench).
 
-The configuration is --config when given. Otherwise the candidates are RESULTS/demo.yaml (written by `demo`;
-RESULTS is --results, else results/), experiments.yaml in the working folder, and demo.yaml in the working folder
-when that folder is itself a results folder (it holds experiments.db). With several candidates the one whose
-experiment the store holds (the most recently updated) wins; with none stored, the first of that list. Without any configuration file the store alone is read (--store URL, else
-$STEREO_STORE_URL, else RESULTS/experiments.db) and its most recent experiment is the one shown; so is --store URL
-alone when no configuration's experiment is in that store.
+The configuration file is the first of:
+  1. `--config FILE`;
+  2. `RESULTS/demo.yaml` when `--results RESULTS` is given and a demo wrote it there;
+  3. `demo.yaml` in the working folder when that folder is a results folder (it holds experiments.db) without an
+     experiments.yaml;
+  4. `experiments.yaml` in the working folder (the paper's experiment, the file the README says to edit);
+  5. `results/demo.yaml` (a demo in the default results folder, when there is no experiments.yaml here).
+So after `orchestrate demo` in the repository every command still uses experiments.yaml; the demo is
+`--config results/demo.yaml` (or `--results results`). Each command's first stderr line names the file chosen
+and why (`announce`; not under --quiet). Without any file, commands that read results read the store alone
+(--store URL, else $STEREO_STORE_URL, else RESULTS/experiments.db) and show its most recent experiment; so does
+--store URL alone when the configuration's experiment is not in that store.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,45 +63,75 @@ class Located:
         held = [e.name for e in store.experiments()]
         what = f"experiment {self.experiment!r}" if self.experiment else "experiment"
         holds = f"it holds {', '.join(map(repr, held))}" if held else "it holds none"
+        demo = self.results / DEMO_CONFIG
+        other = (f", or choose the demo with --config {demo}" if held and demo.is_file() and self.config is not None
+                 and demo.resolve() != Path(self.config.path or "").resolve() else "")
         raise StereoError(f"store {self.store_display} has no {what} ({self.searched}; {holds}); {MAKE_ONE}"
-                          + ("" if not held else ", or choose one with --config FILE"))
+                          + (other or ("" if not held else ", or choose one with --config FILE")))
 
 
-def candidates(args) -> list[Path]:
-    """Configuration files the options and the working folder offer, in order of preference."""
-    if getattr(args, "config", None):
-        return [Path(args.config)]
+_SILENT = []     # announce() says nothing while a command runs another one inside it (demo → report)
+
+
+def config_file(args) -> tuple[Path | None, str]:
+    """(the configuration file the rule of the module docstring chooses, why); (None, what was looked for) when
+    there is none. `--config FILE` that does not exist is a ConfigError."""
+    given = getattr(args, "config", None)
+    if given:
+        if not Path(given).is_file():
+            raise ConfigError(f"configuration file {given} not found")
+        return Path(given), "--config"
     results = getattr(args, "results", None)
-    out = [Path(results or "results") / DEMO_CONFIG, Path(DEFAULT_CONFIG)]
-    if results is None and Path("experiments.db").is_file():   # the working folder is a results folder
-        out.append(Path(DEMO_CONFIG))
-    return [p for p in dict.fromkeys(out) if p.is_file()]
+    if results and (Path(results) / DEMO_CONFIG).is_file():
+        return Path(results) / DEMO_CONFIG, f"the demo's, in --results {results}"
+    here = Path(DEFAULT_CONFIG)
+    if results is None and Path("experiments.db").is_file() and Path(DEMO_CONFIG).is_file() and not here.is_file():
+        return Path(DEMO_CONFIG), "the demo's, in this results folder"
+    if here.is_file():
+        return here, "in the working folder"
+    demo = Path("results") / DEMO_CONFIG
+    if results is None and demo.is_file():
+        return demo, f"the demo's, no {DEFAULT_CONFIG} here"
+    where = Path(results or "results") / DEMO_CONFIG
+    return None, f"no --config, no {DEFAULT_CONFIG} here and no {where}"
+
+
+def announce(args, config: ExperimentConfig, why: str) -> None:
+    """The command's first stderr line: which configuration it uses and why (nothing under --quiet)."""
+    if getattr(args, "quiet", False) or _SILENT:
+        return
+    print(f"configuration: {config.path} ({why}; experiment {config.name!r})", file=sys.stderr, flush=True)
+
+
+def load_config(args, *, announced: bool = True) -> ExperimentConfig:
+    """The configuration a command that needs one uses (the module's rule), announced on stderr."""
+    path, why = config_file(args)
+    if path is None:
+        raise ConfigError(f"configuration file {DEFAULT_CONFIG} not found ({why}); run from the repository, give "
+                          f"--config FILE, or try the demo: `orchestrate demo`")
+    config = _load(args, path)
+    if announced:
+        announce(args, config, why)
+    return config
 
 
 def _load(args, path: Path) -> ExperimentConfig:
     ns = argparse.Namespace(**{**vars(args), "config": str(path)})
-    if path.name == DEMO_CONFIG and path.parent == Path(".") and getattr(args, "results", None) is None:
-        ns.results = "."
+    if path.name == DEMO_CONFIG and getattr(args, "results", None) is None:
+        ns.results = str(path.parent)      # the demo's store and runs are beside its configuration
     return load_config_from_args(ns)
 
 
 def locate(args) -> Located:
     """The experiment the options and the working folder name (see the module docstring)."""
-    paths = candidates(args)
-    if getattr(args, "config", None) and not paths:
-        raise ConfigError(f"configuration file {args.config} not found")
-    configs = [_load(args, p) for p in paths]
-    if not configs:
-        results = Path(getattr(args, "results", None) or "results")
-        return _store_alone(args, f"no --config, no {results / DEMO_CONFIG} and no {DEFAULT_CONFIG} here: read "
-                                  "the store alone")
-    stored = [(exp.updated_at, i) for i, c in enumerate(configs) if (exp := _stored(c)) is not None]
-    if not stored and getattr(args, "store", None) and not getattr(args, "config", None):
-        return _store_alone(args, "no configuration's experiment is in the --store given: read the store alone")
-    chosen = configs[max(stored)[1]] if stored else configs[0]
-    searched = f"looked for {chosen.name!r} of {chosen.path}" + (
-        f" among {', '.join(str(p) for p in paths)}" if len(paths) > 1 else "")
-    return Located(chosen, chosen.store, chosen.name, chosen.results_dir, searched)
+    path, why = config_file(args)
+    if path is None:
+        return _store_alone(args, f"{why}: read the store alone")
+    chosen = _load(args, path)
+    if getattr(args, "store", None) and not getattr(args, "config", None) and _stored(chosen) is None:
+        return _store_alone(args, f"{chosen.name!r} of {path} is not in the --store given: read the store alone")
+    announce(args, chosen, why)
+    return Located(chosen, chosen.store, chosen.name, chosen.results_dir, f"looked for {chosen.name!r} of {path}")
 
 
 def _store_alone(args, searched: str) -> Located:

@@ -68,10 +68,10 @@ def cancel_nodes(store, nodes, runs_dir: Path) -> tuple[list[dict], list[dict]]:
 def run(args) -> int:
     import shutil
 
-    from orchestrator.config import load_config_from_args
     from orchestrator.running.session import open_store
     from stereo.errors import StereoError
-    config = load_config_from_args(args)
+    from orchestrator.cli._locate import load_config
+    config = load_config(args)
     store = open_store(config, create=False)
     try:
         nodes = running_nodes(store, list(args.nodes))

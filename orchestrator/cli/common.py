@@ -65,8 +65,8 @@ def resolve_dataset(args, **build_kw):
         return build_dataset(args.format, args.root, **options, **build_kw)
     if not getattr(args, "name", None):
         raise StereoError("name a configured dataset, or give --format and --root")
-    from orchestrator.config import load_config_from_args
-    config = load_config_from_args(args)
+    from orchestrator.cli._locate import load_config
+    config = load_config(args)
     return config.dataset(args.name).build(**options, **build_kw)
 
 

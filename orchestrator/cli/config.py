@@ -135,7 +135,8 @@ def run_check(args) -> int:
     from orchestrator.planning.plan import check_runnable
     located = _configured(args)
     config = located.config
-    config.check_roots()
+    from orchestrator.cli.rank import require_roots
+    require_roots(config)          # every missing root on its own line, with the ways on
     check_runnable(config)
     nodes = planned_nodes(located)
     outcome = {"config": str(config.path), "experiment": config.name, "ok": True,

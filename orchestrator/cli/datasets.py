@@ -75,8 +75,8 @@ def _dataset(args):
     if not params:
         return resolve_dataset(args)
     if not args.format and args.name:  # --param adds to (not replaces) the configured dataset's params
-        from orchestrator.config import load_config_from_args
-        configured = load_config_from_args(args).dataset(args.name).option_fields().get("params") or {}
+        from orchestrator.cli._locate import load_config
+        configured = load_config(args, announced=False).dataset(args.name).option_fields().get("params") or {}
         params = {**configured, **params}
     return resolve_dataset(args, params=params)
 

@@ -8,8 +8,10 @@ schedules), then runs `rank`, `mix --up-to 11` and `report` on it. Everything st
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import yaml
@@ -117,22 +119,27 @@ def _store_stats(config, store, experiment_id: int, quiet: bool) -> None:
     except ImportError:
         return
     known = store.dataset_stats(experiment_id)
-    for ds in config.all_datasets():
+    datasets = list(config.all_datasets())
+    bar = None if quiet else progress(total=len(datasets), desc="dataset statistics", unit="dataset")
+    computed = 0
+    for ds in datasets:
         data = ds.build()
         fingerprint = data.fingerprint()
-        if ds.name in known and known[ds.name].get("_fingerprint") == fingerprint:
-            continue
-        stats = dict(compute_stats(data, workers=1), _fingerprint=fingerprint)
-        store.set_dataset_stats(experiment_id, ds.name, stats, fingerprint)
-        if not quiet:
-            print(f"stats   {ds.name}", file=sys.stderr)
+        if not (ds.name in known and known[ds.name].get("_fingerprint") == fingerprint):
+            stats = dict(compute_stats(data, workers=1), _fingerprint=fingerprint)
+            store.set_dataset_stats(experiment_id, ds.name, stats, fingerprint)
+            computed += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+        print(f"dataset statistics: {computed} computed, {len(datasets) - computed} reused (the report's datasets "
+              f"table)", file=sys.stderr)
 
 
 def dry_run(args) -> int:
     """The demo's plan without rendering its corpus or writing demo.yaml (stand-ins not rendered yet are listed
     as missing roots: the demo renders them first)."""
-    import dataclasses
-    import tempfile
     from orchestrator.cli import _dryrun
     from orchestrator.config import load_config
     from orchestrator.demo.corpus import build_demo_corpus
@@ -161,7 +168,10 @@ def run(args) -> int:
     from orchestrator.running.session import open_store, register_experiment
     from orchestrator.store.engine import usable_folder
     results = usable_folder(Path(args.results or "results"), "the demo's results")
+    config_path = results / "demo.yaml"
     if not args.quiet:
+        name = demo_config({"pretrain": {}, "train": [], "benchmarks": []}, args.quick, 1)["experiment"]
+        print(f"configuration: {config_path} (written by the demo; experiment {name!r})", file=sys.stderr)
         print(BANNER, file=sys.stderr)
     bar = None if args.quiet else (lambda it=None, total=None, desc="": progress(it, total=total, desc=desc))
     corpus = build_demo_corpus(results / "demo-data", quick=args.quick, progress=bar)
@@ -186,10 +196,38 @@ def run(args) -> int:
         global_args = ["--results", str(results), "--config", str(config_path)]
         if getattr(args, "store", None):
             global_args += ["--store", args.store]
-        report_code = cli_main(global_args + ["report"])
+        from orchestrator.cli import _locate
+        _locate._SILENT.append(True)          # the report's own configuration line would repeat ours
+        try:
+            report_code = cli_main(global_args + ["report"])
+        finally:
+            _locate._SILENT.pop()
+    report = results / "reports" / "report.md"
     if args.json:
         emit_json({"experiment": config.name, "exit": code, "config": str(config_path), "store": config.store_display,
-                   "ranking": outcome["ranking"], "mixes": outcome["mixes"], "report_exit": report_code})
+                   "ranking": outcome["ranking"], "mixes": outcome["mixes"], "report_exit": report_code,
+                   "report": str(report) if not args.no_report and report.is_file() else None})
     elif not args.quiet:
+        print_outcome(config, outcome, config_path, report if not args.no_report and report.is_file() else None)
         print(BANNER, file=sys.stderr)
     return code or (1 if report_code else 0)
+
+
+def print_outcome(config, outcome: dict, config_path: Path, report: Path | None, top: int = 3, stream=None) -> None:
+    """The demo's last words on stdout: the top of its ranking, its best mix, where the report is, and how to
+    look further (every later command needs --config for the demo)."""
+    stream = stream or sys.stdout
+    labels = {d.name: d.label for d in config.train}
+    ranking = outcome.get("ranking") or []
+    print(f"demo ranking (stand-ins; mean of the {len(config.benchmarks)} benchmarks' headline metrics, lower is "
+          f"better), top {min(top, len(ranking))} of {len(ranking)}:", file=stream)
+    for e in ranking[:top]:
+        name = f"{e['dataset']} ({labels.get(e['dataset'], e['dataset'])})"
+        print(f"  {e['rank']:>2}. {name:<28} mean {e['mean']:.2f}", file=stream)
+    mixes = [m for m in outcome.get("mixes") or [] if m.get("mean") is not None]
+    if mixes:
+        best = min(mixes, key=lambda m: m["mean"])
+        print(f"  best mix: MIX {best['k']} (mean {best['mean']:.2f}: {' + '.join(best['datasets'])})", file=stream)
+    if report is not None:
+        print(f"report: {report}", file=stream)
+    print(f"look further: orchestrate --config {config_path} status | export | report --format latex", file=stream)

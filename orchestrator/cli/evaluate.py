@@ -108,9 +108,8 @@ def _configured(args) -> tuple[str | None, str | None]:
     """(benchmark, protocol) that a configured NAME brings with it; (None, None) with --format/--root."""
     if getattr(args, "format", None) or not getattr(args, "name", None):
         return None, None
-    from orchestrator.config import load_config_from_args
-
-    config = load_config_from_args(args)
+    from orchestrator.cli._locate import load_config
+    config = load_config(args)
     return config.dataset(args.name).benchmark, config.protocol
 
 

@@ -27,7 +27,8 @@ def register(subparsers) -> None:
                     "(see `orchestrate status`). Nodes without a training log (evaluations) show their job "
                     "output.", epilog=EPILOG)
     p.add_argument("node", metavar="NODE", help="node key, key prefix or name")
-    p.add_argument("--tail", type=int, default=20, metavar="N", help="last N lines (0: all)")
+    p.add_argument("--tail", type=int, default=20, metavar="N",
+                   help="last N lines (default 20; 0: all); a cut log says so on stderr")
     p.add_argument("-f", "--follow", action="store_true",
                    help="keep printing new lines while the node runs")
     p.add_argument("--job", action="store_true", help="the job's output (job.log) instead of the training log")
@@ -117,6 +118,9 @@ def _print_tail(path: Path, tail: int, show) -> int | None:
         return None
     end = data.rfind(b"\n") + 1                  # a line still being written is printed when complete
     lines = data[:end].decode(errors="replace").splitlines()
+    if tail and len(lines) > tail:               # say that it cut, and how to see everything
+        print(f"# the last {tail} of {len(lines)} lines (--tail 0 shows all)", file=sys.stderr)
+        sys.stderr.flush()
     for line in lines[-tail:] if tail else lines:
         print(show(line))
     sys.stdout.flush()

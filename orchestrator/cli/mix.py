@@ -8,7 +8,7 @@ import sys
 from stereo.errors import StereoError
 
 from orchestrator.cli.common import emit_json
-from orchestrator.cli.rank import add_run_arguments, baselines, model_metrics, run_rank
+from orchestrator.cli.rank import add_run_arguments, baselines, model_metrics, require_roots, run_rank
 
 
 def register(subparsers) -> None:
@@ -90,7 +90,7 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
     report = execute(config, store, plan, experiment_id, retry_failed=args.retry_failed, rerun=args.rerun,
                      display=not args.quiet)
     if not args.quiet:
-        summarize(report, plan)
+        summarize(report, plan, label="mix")
     benchmarks = [b.benchmark for b in config.benchmarks]
     rows = []
     for model, node in planned:
@@ -103,10 +103,10 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
 
 
 def run(args) -> int:
-    from orchestrator.config import load_config_from_args
+    from orchestrator.cli._locate import load_config
     from orchestrator.planning.plan import plan_rank
     from orchestrator.running.session import open_store, register_experiment
-    config = load_config_from_args(args)
+    config = load_config(args)
     if args.up_to > len(config.train) or args.up_to < 1:
         raise StereoError(f"--up-to must be between 1 and the number of training datasets ({len(config.train)}), "
                           f"got {args.up_to}")
@@ -115,6 +115,7 @@ def run(args) -> int:
             raise StereoError("--dry-run plans from the measured ranking; leave out --use-imported-ranking")
         from orchestrator.cli import _dryrun
         return _dryrun.run(args, config, "mix", up_to=args.up_to)
+    require_roots(config)
     if args.use_imported_ranking:
         from orchestrator.planning.plan import preflight
         preflight(config)

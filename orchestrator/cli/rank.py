@@ -107,7 +107,7 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     report = execute(config, store, plan, experiment_id, retry_failed=args.retry_failed, rerun=args.rerun,
                      display=not args.quiet)
     if not args.quiet:
-        summarize(report, plan)
+        summarize(report, plan, label="rank")
     benchmarks = [b.benchmark for b in config.benchmarks]
     entries, failures = rank(measured_candidates(store, config, planner, singles), benchmarks)
     entries = [dict(e, fraction_reached=1.0) for e in entries]
@@ -154,11 +154,34 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
               file=stream)
 
 
+def require_roots(config) -> None:
+    """Refuse (exit 2) when dataset roots are missing: several each on its own line with its key and line, then
+    the two ways on (edit the roots; or continue with the demo's configuration when a demo was run); a single
+    one as its one-line error."""
+    from orchestrator.results.dryrun import missing_roots, shown_path
+    missing = missing_roots(config)
+    if len(missing) < 2:
+        config.check_roots()        # one missing root: its one line, with its key and line
+        return
+    from orchestrator.config import DEMO_CONFIG, ConfigError
+    where = "\n".join(f"  {m['key']}" + (f" (line {m['line']})" if m["line"] else "") + f": {m['root']}"
+                      for m in missing)
+    demo = config.results_dir / DEMO_CONFIG
+    if config.path is not None and config.path.name != DEMO_CONFIG and demo.is_file():
+        other = f"continue the demo with `--config {shown_path(demo)}` (e.g. `orchestrate --config {shown_path(demo)} rank`)"
+    else:
+        other = "try the whole experiment on built-in stand-ins first: `orchestrate demo`"
+    raise ConfigError(f"{len(missing)} dataset roots do not exist:\n{where}\nTwo ways on: edit these roots in "
+                      f"{config.path} (the folders the official archives extract into; `orchestrate datasets check "
+                      f"NAME` verifies one), or {other}. `--dry-run` shows the plan without the data.",
+                      source=str(config.path))
+
+
 def run(args) -> int:
-    from orchestrator.config import load_config_from_args
+    from orchestrator.cli._locate import load_config
     from orchestrator.planning.plan import plan_rank
     from orchestrator.running.session import open_store, register_experiment
-    config = load_config_from_args(args)
+    config = load_config(args)
     if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):
         from orchestrator.config import ConfigError
         raise ConfigError(f"--budget halving needs --eta > 1 and --keep >= 1 "
@@ -166,6 +189,7 @@ def run(args) -> int:
     if args.dry_run:
         from orchestrator.cli import _dryrun
         return _dryrun.run(args, config, "rank")
+    require_roots(config)
     planned = plan_rank(config)
     store = open_store(config)
     try:

@@ -74,8 +74,8 @@ def training_dataset(args):
         return resolve_dataset(args)
     if not args.datasets:
         raise StereoError("name the training data: --datasets D1,D2 (configured names) or --format F --root R")
-    from orchestrator.config import load_config_from_args
-    config = load_config_from_args(args)
+    from orchestrator.cli._locate import load_config
+    config = load_config(args)
     names = [n.strip() for n in args.datasets.split(",") if n.strip()]
     datasets = [config.dataset(name).build() for name in names]
     if len(datasets) == 1:

@@ -56,7 +56,7 @@ def parse_executor(r: Reader, value, path) -> ExecutorConfig:
                                               f"a lease would expire before its renewal")
     return ExecutorConfig(
         kind=kind,
-        gpus=r.integer(v.get("gpus", 1), path + ("gpus",), minimum=0),
+        gpus_asked=None if v.get("gpus") is None else r.integer(v["gpus"], path + ("gpus",), minimum=0),
         slots=None if v.get("slots") is None else r.integer(v["slots"], path + ("slots",), minimum=1),
         threads=None if v.get("threads") is None else r.integer(v["threads"], path + ("threads",), minimum=1),
         lease_seconds=lease, heartbeat_seconds=heartbeat,

@@ -2,6 +2,11 @@
 fixed vocabularies (benchmarks, metrics, clipping modes) the validators and the schema share."""
 from __future__ import annotations
 
+import functools
+import os
+import shutil
+import subprocess
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -133,13 +138,14 @@ class PretrainConfig:
 
 @dataclass(frozen=True)
 class ExecutorConfig:
-    """Where nodes run. `gpus` per run (0: CPU); `slots`: concurrent CPU runs; `threads`: torch threads per run;
-    `lease_seconds`: how long a claim lives without a heartbeat (below it: `heartbeat_seconds`);
-    `max_attempts`: how often a node whose job vanished (killed, fork server dead, lost by Slurm) is started in
-    all, each time from its last checkpoint; `slurm`: options for the Slurm executor."""
+    """Where nodes run. `gpus` per training (0: CPU), as configured in `gpus_asked`; not configured: on a local
+    executor the GPUs this machine has (0 without any), on Slurm 1; `slots`: concurrent CPU runs; `threads`:
+    torch threads per run; `lease_seconds`: how long a claim lives without a heartbeat (below it:
+    `heartbeat_seconds`); `max_attempts`: how often a node whose job vanished (killed, fork server dead, lost by
+    Slurm) is started in all, each time from its last checkpoint; `slurm`: options for the Slurm executor."""
 
     kind: str = "local"
-    gpus: int = 1
+    gpus_asked: int | None = None
     slots: int | None = None
     threads: int | None = None
     lease_seconds: float = 60.0
@@ -150,6 +156,32 @@ class ExecutorConfig:
     @property
     def heartbeat(self) -> float:
         return self.heartbeat_seconds if self.heartbeat_seconds else max(0.05, self.lease_seconds / 4)
+
+    @property
+    def gpus(self) -> int:
+        """GPUs per training: as configured, else those of this machine (local) or 1 (Slurm)."""
+        if self.gpus_asked is not None:
+            return self.gpus_asked
+        return 1 if self.kind == "slurm" else gpus_present()
+
+
+@functools.lru_cache(maxsize=1)
+def gpus_present() -> int:
+    """How many NVIDIA GPUs this machine shows, without importing torch: CUDA_VISIBLE_DEVICES when set, else the
+    driver's /proc/driver/nvidia/gpus entries, else `nvidia-smi -L`; 0 when none of them says any."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return len([g for g in visible.split(",") if g.strip() and g.strip() != "-1"])
+    proc = Path("/proc/driver/nvidia/gpus")
+    if proc.is_dir():
+        return len([p for p in proc.iterdir() if p.is_dir()])
+    if shutil.which("nvidia-smi"):
+        try:
+            out = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=20).stdout
+        except (OSError, subprocess.SubprocessError):
+            return 0
+        return sum(1 for line in out.splitlines() if line.startswith("GPU "))
+    return 0
 
 
 @dataclass(frozen=True)

@@ -81,8 +81,11 @@ def datasets_table(data: ReportData) -> Table | None:
         return None
     columns = ["Dataset", "Venue", *[h for h, _ in FLAG_COLUMNS], "Dense", "W", "Acc.", "Div.", "Type",
                "Resolution", "Baseline", "FL", "Range", "Ave./Med."]
-    table = Table("datasets", "Datasets: metadata from the configuration, measured columns from the data",
-                  columns, "l" + "l" + "c" * 6 + "l" * 8)
+    caption = "Datasets: metadata from the configuration, measured columns from the data"
+    if data.standins:
+        caption = ("Datasets: procedural STAND-INS, not the real datasets (metadata: the real dataset each stands in "
+                   "for; measured columns: the stand-in)")
+    table = Table("datasets", caption, columns, "l" + "l" + "c" * 6 + "l" * 8)
     order = sorted(data.datasets, key=lambda d: d.role == "benchmark")
     for info in order:
         m = info.meta
@@ -90,6 +93,8 @@ def datasets_table(data: ReportData) -> Table | None:
         name = info.name + (" (test)" if info.role == "benchmark" else "")
         if info.label and info.label != info.name:
             name += f" [{info.label}]"
+        if info.standin_for:
+            name += f" (stand-in for {info.standin_for})"
         cells = [text_cell(name), _text(m.get("venue") or m.get("year")),
                  *[flag_cell(m.get(key)) for _, key in FLAG_COLUMNS],
                  flag_cell(got["dense"]) if isinstance(got["dense"], bool) or got["dense"] is None
@@ -100,4 +105,8 @@ def datasets_table(data: ReportData) -> Table | None:
         table.rows.append(Row(cells))
     table.notes.append(f"Resolution, range, Ave./Med. (disparity, px) and Dense (GT on at least "
                        f"{DENSE_SHARE:.0%} of the pixels) are measured from the data; {MISSING}: unknown.")
+    if data.standins:
+        table.notes.append(f"{len(data.standins)} of the {len(data.datasets)} datasets are stand-ins rendered on this "
+                           f"machine by `orchestrate demo` (procedural scenes whose disparity statistics follow the "
+                           f"real datasets'): no number here says anything about the real datasets.")
     return table

@@ -64,9 +64,15 @@ def disparity_histograms(datasets: list[DatasetInfo], stem: Path, formats=("png"
 def mix_curve(data: ReportData, stem: Path, formats=("png",)) -> list[Path]:
     """Error of MIX_k against k: one line per benchmark and a thick one for the mean (measured mixes of the
     ranking model only); the baseline's mean as a dashed reference."""
+    fig = mix_curve_figure(data)
+    return [] if fig is None else _save(fig, stem, formats)
+
+
+def mix_curve_figure(data: ReportData) -> Figure | None:
+    """The figure of `mix_curve`, its legend beside the axes (None without measured mixes)."""
     mixes = sorted(data.of_ranking_model(data.of_kind("mix", imported=False)), key=lambda r: r.k or len(r.datasets))
     if not mixes:
-        return []
+        return None
     ks = [r.k or len(r.datasets) for r in mixes]
     fig = Figure(figsize=(6.4, 4.0), layout="constrained")
     ax = fig.subplots()
@@ -84,8 +90,12 @@ def mix_curve(data: ReportData, stem: Path, formats=("png",)) -> list[Path]:
     ax.set_ylabel("error (%)")
     ax.set_title("MIX$_k$: zero-shot error against k")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, ncols=2)
-    return _save(fig, stem, formats)
+    # beside the axes, never over a line (inside, the five lines leave it no empty corner)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper", fontsize=8)
+    return fig
+
+
+ERROR_MAX_PX = 5.0   # the error maps' colour scale ends here (beyond: the brightest colour)
 
 
 def read_disparity(path: Path) -> np.ndarray:
@@ -118,8 +128,15 @@ def default_runs(data: ReportData, limit: int = 3) -> list[str]:
 
 def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[str] | None = None,
                      per_benchmark: int = 1) -> list[Path]:
-    """Rows: benchmark images predicted by every selected run; columns: the left image, then each run's
-    disparity with one colour scale per row (magma, near = bright)."""
+    """The figure of `qualitative_figure`, saved (nothing without predictions)."""
+    fig = qualitative_figure(data, runs, per_benchmark)
+    return [] if fig is None else _save(fig, stem, formats)
+
+
+def qualitative_figure(data: ReportData, runs: list[str] | None = None, per_benchmark: int = 1) -> Figure | None:
+    """Rows: benchmark images predicted by every selected run; columns: the left image and the ground truth
+    (when the data is readable), then each run's disparity (one colour scale per row, magma, near = bright) beside
+    its error map (|prediction - ground truth| on the GT pixels, 0 to ERROR_MAX_PX, black: no GT)."""
     from stereo import io
 
     runs = runs or default_runs(data)
@@ -131,17 +148,22 @@ def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[
         common = [n for n in names if all((r, b, n) in by_key for r in runs)]
         images += [(b, n) for n in common[:per_benchmark]]
     if not runs or not images:
-        return []
+        return None
     with_left = any((b, n) in data.left_images for b, n in images)
-    cols = len(runs) + int(with_left)
+    with_gt = any((b, n) in data.ground_truth for b, n in images)
+    cols = int(with_left) + int(with_gt) + len(runs) * (2 if with_gt else 1)
     loaded = [[read_disparity(Path(by_key[(r, b, n)])) for r in runs] for b, n in images]
-    # rows as tall as their images at 3.2 in per column (KITTI is 3.3:1, Middlebury about 1.4:1), plus titles
-    heights = [3.2 * preds[0].shape[0] / preds[0].shape[1] + 0.45 for preds in loaded]
-    fig = Figure(figsize=(3.2 * cols + 0.8, sum(heights)), layout="constrained")
+    width = 3.2 if cols <= 4 else 2.4
+    # rows as tall as their images at `width` in per column (KITTI is 3.3:1, Middlebury about 1.4:1), plus titles
+    heights = [width * preds[0].shape[0] / preds[0].shape[1] + 0.45 for preds in loaded]
+    fig = Figure(figsize=(width * cols + 1.6, sum(heights)), layout="constrained")
     axes = fig.subplots(len(images), cols, squeeze=False, gridspec_kw={"height_ratios": heights})
     for i, ((b, n), preds) in enumerate(zip(images, loaded)):
-        finite = np.concatenate([p[np.isfinite(p)].ravel() for p in preds])
+        gt = data.ground_truth.get((b, n))
+        finite = np.concatenate([p[np.isfinite(p)].ravel() for p in preds] +
+                                ([gt[0][gt[1]].ravel()] if gt is not None else []))
         vmin, vmax = (np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0))
+        vmax = max(vmax, vmin + 1e-6)
         j = 0
         if with_left:
             ax = axes[i, 0]
@@ -150,13 +172,32 @@ def qualitative_grid(data: ReportData, stem: Path, formats=("png",), runs: list[
                 ax.imshow(io.read_image(left))
             ax.set_title(f"{data.label(b)} {n}", fontsize=9)
             j = 1
+        if with_gt:
+            axes[i, j].set_facecolor("black")      # pixels without GT
+            if gt is not None:
+                axes[i, j].imshow(np.where(gt[1], gt[0], np.nan), cmap="magma", vmin=vmin, vmax=vmax)
+            axes[i, j].set_title("ground truth", fontsize=9)
+            j += 1
+        errors = None
         for r, pred in zip(runs, preds):
             ax = axes[i, j]
-            shown = ax.imshow(pred, cmap="magma", vmin=vmin, vmax=max(vmax, vmin + 1e-6))
+            shown = ax.imshow(pred, cmap="magma", vmin=vmin, vmax=vmax)
             ax.set_title(r if with_left else f"{r} — {data.label(b)} {n}", fontsize=9)
             j += 1
+            if with_gt:
+                ax = axes[i, j]
+                ax.set_facecolor("black")
+                if gt is not None and gt[0].shape == pred.shape:
+                    error = np.where(gt[1], np.abs(pred - gt[0]), np.nan)
+                    errors = ax.imshow(error, cmap="inferno", vmin=0, vmax=ERROR_MAX_PX)
+                    scored = error[np.isfinite(error)]
+                    ax.set_title(f"error, EPE {scored.mean():.2f} px" if scored.size else "error", fontsize=9)
+                j += 1
         fig.colorbar(shown, ax=axes[i, -1], fraction=0.05, pad=0.02).set_label("disparity (px)", fontsize=8)
+        if errors is not None:
+            fig.colorbar(errors, ax=axes[i, -1], fraction=0.05, pad=0.02).set_label(
+                f"|error| (px, {ERROR_MAX_PX:g}+ clipped)", fontsize=8)
         for ax in axes[i]:
             ax.set_xticks([])
             ax.set_yticks([])
-    return _save(fig, stem, formats)
+    return fig

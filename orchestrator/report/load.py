@@ -152,9 +152,13 @@ def _predictions(store, data: ReportData, evaluations: dict) -> None:
                         for eid, _, _ in found})
 
 
+GROUND_TRUTH_PER_BENCHMARK = 3
+
+
 def _left_images(data: ReportData, specs: dict[str, Any]) -> None:
-    """Best effort: the left image of each predicted benchmark sample, from the evaluation's dataset spec.
-    A benchmark whose root is gone keeps its predictions; the figure then shows no left image."""
+    """Best effort: the left image of each predicted benchmark sample, and the ground truth of the first few, from
+    the evaluation's dataset spec. A benchmark whose root is gone keeps its predictions; the figure then shows no
+    left image and no ground truth."""
     for benchmark, spec in specs.items():
         ds = (spec or {}).get("dataset") or {}
         if not ds.get("format") or not ds.get("root"):
@@ -168,9 +172,16 @@ def _left_images(data: ReportData, specs: dict[str, Any]) -> None:
         except (StereoError, OSError, TypeError):
             continue
         wanted = {p.image for p in data.predictions if p.benchmark == benchmark}
-        for files in dataset.files:
+        first = set(sorted(wanted)[:GROUND_TRUTH_PER_BENCHMARK])   # the images the qualitative figure shows
+        for index, files in enumerate(dataset.files):
             if files.name in wanted:
                 data.left_images[(benchmark, files.name)] = Path(files.left)
+            if files.name in first:
+                try:
+                    sample = dataset[index]
+                except (StereoError, OSError, ValueError):
+                    continue
+                data.ground_truth[(benchmark, files.name)] = (sample["disp"], sample["valid"])
 
 
 def load_report_data(store, experiment: str | None = None, *, benchmarks: list[str] | None = None,

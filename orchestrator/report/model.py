@@ -69,6 +69,12 @@ class DatasetInfo:
     stats: dict[str, Any] | None = None
 
     @property
+    def standin_for(self) -> str | None:
+        """The real dataset this one is a procedural stand-in for (the demo's corpus), or None."""
+        value = self.meta.get("standin_for")
+        return str(value) if value else None
+
+    @property
     def short(self) -> str:
         return self.label or self.name
 
@@ -114,6 +120,8 @@ class ReportData:
     images: dict[str, list[str]] = field(default_factory=dict)
     predictions: list[Prediction] = field(default_factory=list)
     left_images: dict[tuple[str, str], Path] = field(default_factory=dict)
+    # (benchmark, image) -> (disparity, valid) of the first predicted images, for the qualitative figure
+    ground_truth: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     curves: list = field(default_factory=list)       # orchestrator.report.curves.Curve, final-ranking order
     budget: dict | None = None                       # the latest halving ranking (orchestrator.report.budget_table)
     ranking: str | None = None         # which stored ranking the single table's ranks are ("#3, measured, ...")
@@ -122,6 +130,19 @@ class ReportData:
 
     def label(self, benchmark: str) -> str:
         return BENCHMARK_LABELS.get(benchmark, benchmark)
+
+    @property
+    def standins(self) -> list[DatasetInfo]:
+        """The datasets that are procedural stand-ins (the demo's), not real data: the report says so."""
+        return [d for d in self.datasets if d.standin_for]
+
+    @property
+    def title(self) -> str:
+        """The report's title; a report on stand-in data says so in it."""
+        title = f"Experiment {self.experiment} (protocol {self.protocol})"
+        if self.standins:
+            title += " on procedural STAND-INS, not the real datasets"
+        return title
 
     def dataset(self, name: str) -> DatasetInfo | None:
         for d in self.datasets:

@@ -96,7 +96,7 @@ def write_report(data: ReportData, out_dir, fmt: str = "markdown", *, ci: bool =
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tables = build_tables(data, ci=ci, n_boot=n_boot, seed=seed)
-    title = f"Experiment {data.experiment} (protocol {data.protocol})"
+    title = data.title
     if fmt == "html":
         with tempfile.TemporaryDirectory(prefix="report-figures-") as tmp:   # inlined, then gone
             figs = build_figures(data, Path(tmp), ("png",), runs) if with_figures else []

@@ -58,8 +58,17 @@ def missing_roots(config) -> list[dict]:
         if ds.synth or ds.root.exists():
             continue
         line = line_of(config.lines, key_path(ds.key, "root")) if ds.key else None
-        out.append({"dataset": ds.name, "key": f"{ds.key or ds.name}.root", "line": line, "root": str(ds.root)})
+        out.append({"dataset": ds.name, "key": f"{ds.key or ds.name}.root", "line": line, "root": shown_path(ds.root)})
     return out
+
+
+def shown_path(path) -> str:
+    """A path as messages show it: relative to the working folder when inside it (no machine paths)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve())) if p.is_absolute() else str(p)
+    except ValueError:
+        return str(p)
 
 
 def checkpoints(config) -> list[dict]:
@@ -137,12 +146,13 @@ def bench_command(model: str, device: str, batch: int, crop) -> str:
 def estimate(config, plan: Plan, run: set, measured: list, resources: dict, images: dict) -> dict:
     """Seconds per node to run on the executor's device, per model and device the totals, and the wall time."""
     device = resources["device"]
-    wanted = ["cuda"] if resources.get("gpus_here") == 0 else []    # GPUs asked for, none here: estimate them too
+    # on the CPU here, unless told to stay there (gpus: 0), the GPUs a run elsewhere would have are estimated too
+    wanted = ["cuda"] if device == "cpu" and config.executor.gpus_asked != 0 else []
 
     def gpus_of(dev: str) -> int:
         if dev != "cuda":
             return 1
-        return max(1, (resources["gpus_per_training"] if dev == device else ex_gpus(config)) or 1)
+        return max(1, (resources["gpus_per_training"] if dev == device else config.executor.gpus_asked) or 1)
     models: dict[tuple, dict] = {}
     seconds: dict[str, float] = {}
     unknown: list[str] = []

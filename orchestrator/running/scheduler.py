@@ -433,11 +433,13 @@ def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_faile
         scheduler.close()
 
 
-def summarize(report: RunReport, plan: Plan, stream=None) -> None:
-    """The closing lines of a run: what failed (with the first line of its error) and what it blocked."""
+def summarize(report: RunReport, plan: Plan, stream=None, label: str = "") -> None:
+    """The closing lines of a run: what failed (with the first line of its error) and what it blocked.
+    `label` names the plan (`rank: 60/60 nodes done`), so that a command running two plans says which is which."""
     stream = stream or sys.stderr
     ran = len(report.ran)
-    print(f"{len(report.done)}/{len(plan)} nodes done ({ran} run now), {len(report.failed)} failed, "
+    print(f"{label + ': ' if label else ''}{len(report.done)}/{len(plan)} nodes done ({ran} run now), "
+          f"{len(report.failed)} failed, "
           f"{len(report.blocked)} waiting on a failure", file=stream)
     for key, error in report.failed.items():
         first = (error or "").strip().splitlines()[0] if error else ""

@@ -45,7 +45,8 @@ def local_resources(config, gpu_ids: list[str] | None = None) -> tuple[list[str]
     """(GPU ids, CPU slots, torch threads per CPU run) the local executor uses for a configuration."""
     ex = config.executor
     gpus = [] if ex.gpus == 0 else (detect_gpus() if gpu_ids is None else gpu_ids)
-    slots = ex.slots or (1 if not gpus else max(1, (os.cpu_count() or 2) // 4))
+    # CPU only: up to 4 runs at once with 2 or more torch threads each; beside GPUs: a quarter of the cores
+    slots = ex.slots or (max(1, min(4, (os.cpu_count() or 1) // 2)) if not gpus else max(1, (os.cpu_count() or 2) // 4))
     threads = ex.threads or (max(1, (os.cpu_count() or 1) // slots) if not gpus else None)
     return gpus, slots, threads
 
