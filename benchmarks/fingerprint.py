@@ -10,7 +10,15 @@
    and cold again with `fingerprint: content` on every dataset. `stat` calls are counted at the Python level
    (os.stat / os.lstat, which pathlib, os.path and the families go through); directory listings are not stats.
 
+3. `--real N`: a dataset of N real-sized files instead (random bytes, 1-3 MB each, in `list` layout: left,
+   right, disparity per sample), fingerprinted by content (`stereo.datasets.filehash`) in each mode: cold (an
+   empty per-machine hash cache and the files evicted from the page cache with posix_fadvise, as after a copy
+   to new storage), warm (the hash cache filled: one stat per file), and after `cp -r` (new inodes: hashed
+   again, from the page cache); beside the previous release's mtime fingerprint (stat only). Figures per file
+   are extrapolated to SceneFlow (308k files).
+
     python benchmarks/fingerprint.py [--files 300000] [--keep]
+    python benchmarks/fingerprint.py --real 3000
 """
 from __future__ import annotations
 
@@ -123,8 +131,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--files", type=int, default=300_000, help="files in the generated tree (at least)")
     parser.add_argument("--keep", action="store_true", help="keep the generated tree")
+    parser.add_argument("--real", type=int, default=0, metavar="N",
+                        help="instead: N real-sized files (1-3 MB) hashed by content, cold and warm")
     args = parser.parse_args()
     base = Path(tempfile.mkdtemp(prefix="fingerprint-bench-"))
+    os.environ["STEREO_HASH_CACHE"] = str(base / "file-hashes.sqlite")   # this run's own, empty at first
+    if args.real:
+        try:
+            return real_files(base, args.real)
+        finally:
+            shutil.rmtree(base, ignore_errors=True)
     try:
         corpus = build_demo_corpus(base / "corpus", quick=True)
         multipliable = [corpus["pretrain"], *(s for s in corpus["train"] if s["format"] != "list")]
@@ -154,6 +170,72 @@ def main() -> None:
             print(f"kept {base}")
         else:
             shutil.rmtree(base, ignore_errors=True)
+
+
+def evict(paths) -> None:
+    """Drop the files' pages from the page cache (their next read comes from the disk)."""
+    for path in paths:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def real_files(base: Path, n: int) -> None:
+    import numpy as np
+    from orchestrator.planning.earlier import mtime_fingerprint
+    from stereo.datasets import build_dataset
+    from stereo.datasets.filehash import hash_cache
+    root = base / "data"
+    root.mkdir()
+    rng = np.random.default_rng(0)
+    samples, lines, total = -(-n // 3), [], 0
+    t0 = time.perf_counter()
+    for i in range(samples):
+        names = [f"{i:06d}_l.png", f"{i:06d}_r.png", f"{i:06d}_d.pfm"]
+        for name in names:
+            size = int(rng.integers(1 << 20, 3 << 20))
+            (root / name).write_bytes(rng.bytes(size))
+            total += size
+        lines.append(" ".join(names))
+    (root / "list.txt").write_text("\n".join(lines) + "\n")
+    files = [p for p in root.iterdir() if p.suffix in (".png", ".pfm")]
+    print(f"tree: {len(files):,} files, {total / 2**30:.2f} GiB (1-3 MB each) written in "
+          f"{time.perf_counter() - t0:.0f} s under {root}")
+    ds = build_dataset("list", root / "list.txt", decoder="pfm")
+
+    def timed(label: str, fn) -> float:
+        files_seen = len(files)
+        start = time.perf_counter()
+        fn()
+        seconds = time.perf_counter() - start
+        print(f"{label:<46} {seconds:8.2f} s  {files_seen / seconds:9.0f} files/s  "
+              f"SceneFlow (308k files): {seconds / files_seen * 308_000 / 60:7.1f} min")
+        return seconds
+
+    evict(files)
+    timed("previous release: mtime fingerprint (stat)", lambda: mtime_fingerprint(ds, "stat"))
+    results = {}
+    for mode in ("sample", "full"):
+        os.environ["STEREO_HASH_CACHE"] = str(base / f"hashes-{mode}.sqlite")
+        evict(files)
+        cold = timed(f"{mode}: cold (empty cache, files not in memory)",
+                     lambda: results.setdefault(mode, ds.fingerprint(mode)))
+        warm = timed(f"{mode}: warm (hash cache filled)", lambda: ds.fingerprint(mode))
+        assert ds.fingerprint(mode) == results[mode]
+        print(f"{'':<46} warm / cold: {warm / cold:.4f}")
+    copy = base / "copy"
+    shutil.copytree(root, copy, copy_function=shutil.copyfile)        # cp -r: new inodes and mtimes
+    copied = build_dataset("list", copy / "list.txt", decoder="pfm")
+    os.environ["STEREO_HASH_CACHE"] = str(base / "hashes-sample.sqlite")
+    timed("sample: after cp -r (new inodes, in page cache)", lambda: copied.fingerprint("sample"))
+    assert copied.fingerprint("sample") == results["sample"], "a copy must keep the fingerprint"
+    evict(files)
+    timed("content: every byte, every scan (no cache)", lambda: ds.fingerprint("content"))
+    print(f"hash cache: {hash_cache().path} ({Path(hash_cache().path).stat().st_size / 1024:.0f} KiB for "
+          f"{2 * len(files):,} entries)")
 
 
 def _samples(spec: dict):

@@ -11,6 +11,18 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("STEREO_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _hash_cache(tmp_path_factory):
+    """The tests' own per-machine file-hash cache (stereo.datasets.filehash), not the user's ~/.cache one;
+    subprocesses inherit it."""
+    if "STEREO_HASH_CACHE" in os.environ:
+        yield
+        return
+    os.environ["STEREO_HASH_CACHE"] = str(tmp_path_factory.mktemp("hash-cache") / "file-hashes.sqlite")
+    yield
+    os.environ.pop("STEREO_HASH_CACHE", None)
+
+
 def require(condition: bool, what: str) -> None:
     """Skip (on a user's machine) or fail (in CI) when a test's external requirement is missing."""
     if condition:

@@ -119,11 +119,10 @@ def test_rebuild_reuses_what_is_complete(corpus, tmp_path):
     build_demo_corpus(root, quick=True, progress=lambda it, total, desc: rendered.append(desc) or it)
     assert rendered == [f"render {target['name']}"]
     assert not list(root.glob("quick/*.partial-*"))
-    # the re-rendered set holds the same bytes in new files: its content fingerprint stays, its stat one (mtimes)
-    # moves; every other set keeps both
+    # the re-rendered set holds the same bytes in new files: its fingerprints (by content) stay, in every mode;
+    # every other set is untouched
     assert {s["name"]: _build(s).fingerprint("content") for s in first["train"]} == contents
-    now = {s["name"]: _build(s).fingerprint() for s in first["train"]}
-    assert {name for name in now if now[name] != fingerprints[name]} == {target["name"]}
+    assert {s["name"]: _build(s).fingerprint() for s in first["train"]} == fingerprints
     changed = {p for p, t in mtimes.items() if p.exists() and p.stat().st_mtime_ns != t}
     assert changed and all(target["name"] in str(p) for p in changed)
 

@@ -105,8 +105,9 @@ def test_every_training_option_is_either_in_the_key_or_runtime_only():
 
 
 def test_editing_a_file_in_place_changes_the_fingerprint(tmp_path):
-    """Same byte size, new bytes: the mtime shows it; with `fingerprint: content` the bytes show it even when
-    the mtime is put back (file systems that do not keep mtimes)."""
+    """Same byte size, new bytes: the file is hashed again once its mtime moved, and its content hash shows the
+    edit. The per-machine hash cache trusts an unchanged (inode, size, mtime): an edit whose mtime was put back
+    before any scan saw it is seen only by `fingerprint: content`, which trusts no stat."""
     from orchestrator_data import tiny_experiment
     path = tiny_experiment(tmp_path, train=("alpha",))
     gt = tmp_path / "data" / "alpha" / "0_d.pfm"
@@ -120,12 +121,74 @@ def test_editing_a_file_in_place_changes_the_fingerprint(tmp_path):
     data = bytearray(gt.read_bytes())
     data[-1] ^= 0xFF
     gt.write_bytes(bytes(data))
-    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns + 1_000_000))
+    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))       # the mtime put back at once
     assert os.path.getsize(gt) == stamp.st_size
-    assert finetune_key() != before
-    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))       # the mtime put back: only content sees it
-    assert finetune_key() == before
+    assert finetune_key() == before                                 # the cache trusted the unchanged stat
     assert finetune_key("train.alpha.fingerprint=content") != before_content
+    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns + 1_000_000))
+    assert finetune_key() != before                                 # touched: hashed again, the bytes show it
+    os.utime(gt, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    assert finetune_key() != before                                 # the new hash stays with the file
+
+
+def _keys_by_name(path: Path) -> dict[str, str]:
+    config = load_config(path, (AT,))
+    planner = Planner(config)
+    plan, _, _ = planner.rank_plan()
+    mixes, _ = planner.mix_plan([ds.name for ds in config.train], 2, ranking_id=None)
+    plan.extend(mixes)
+    return {node.name: node.key for node in plan}
+
+
+def _pointed_at(path: Path, old: Path, new: Path) -> Path:
+    """The configuration at `path` with every dataset root under `old` moved under `new` (written beside it)."""
+    text = path.read_text().replace(str(old), str(new))
+    out = path.with_name(f"{path.stem}-{new.name}.yaml")
+    out.write_text(text)
+    return out
+
+
+def test_copied_or_moved_data_keeps_every_key(tmp_path, monkeypatch):
+    """`cp -r` (new inodes and mtimes), a move to another root, and a copy on another machine (an empty hash
+    cache) plan the same keys; the copy's files are hashed once, then their hashes are read from the cache."""
+    import shutil
+    import sqlite3
+    from orchestrator_data import tiny_experiment
+    path = tiny_experiment(tmp_path)
+    before = _keys_by_name(path)
+    data = tmp_path / "data"
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy, copy_function=shutil.copyfile)     # like cp -r: contents only, new mtimes
+    some = next(copy.rglob("*.png"))
+    assert some.stat().st_mtime_ns != (data / some.relative_to(copy)).stat().st_mtime_ns
+    copied = _pointed_at(path, data, copy)
+    assert _keys_by_name(copied) == before
+    with sqlite3.connect(os.environ["STEREO_HASH_CACHE"]) as con:   # this machine now remembers the copy's hashes
+        remembered = {row[0] for row in con.execute("SELECT path FROM hashes")}
+    assert {str(p) for p in copy.rglob("*") if p.suffix in (".png", ".pfm")} <= remembered
+    assert _keys_by_name(copied) == before
+    moved = tmp_path / "elsewhere" / "data"
+    moved.parent.mkdir()
+    copy.rename(moved)
+    assert _keys_by_name(_pointed_at(path, data, moved)) == before
+    monkeypatch.setenv("STEREO_HASH_CACHE", str(tmp_path / "another-machine.sqlite"))
+    assert _keys_by_name(_pointed_at(path, data, moved)) == before
+
+
+def test_a_content_edit_rekeys_only_its_dependents(tmp_path):
+    from orchestrator_data import tiny_experiment
+    path = tiny_experiment(tmp_path)
+    before = _keys_by_name(path)
+    image = tmp_path / "data" / "beta" / "1_l.png"
+    data = bytearray(image.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    image.write_bytes(bytes(data))
+    os.utime(image, ns=(0, image.stat().st_mtime_ns + 1_000_000))
+    after = _keys_by_name(path)
+    assert after.keys() == before.keys()
+    changed = {name for name in before if after[name] != before[name]}
+    assert changed == {name for name in before if "BET" in name or name.startswith(("mix:2", "eval:MIX2"))}
+    assert "finetune:BET" in changed and "mix:1" not in changed and "pretrain:SF" not in changed
 
 
 def test_one_command_fingerprints_each_dataset_once(experiment, monkeypatch):

@@ -50,6 +50,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", default=None, metavar="FILE", help="write to FILE instead of stdout")
     p.add_argument("--per-image", action="store_true", help="one line per image of every evaluation")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout (same as --format json)")
+    p.add_argument("--all", action="store_true",
+                   help="also the results of earlier plans (made by an earlier program version or configuration): "
+                        "rows named 'NAME (earlier plan, VERSION)', with a plan column")
     p.set_defaults(func=run)
 
 
@@ -97,6 +100,34 @@ def export_table(store, experiment, current=None) -> dict:
     for r in rows:
         r.pop("state", None)
     return {"experiment": experiment.name, "protocol": experiment.protocol, "benchmarks": benchmarks, "rows": rows}
+
+
+def earlier_rows(store, current) -> list[dict]:
+    """Rows of the results of an earlier plan (`CurrentResults.earlier`), one per trained model, named
+    'LABEL (earlier plan, VERSION)', kind as its role, plan 'earlier (program version VERSION)'."""
+    from orchestrator.results.ranking import mean_of
+    kinds = {"pretrain": "baseline", "finetune": "single", "mix": "mix"}
+    benchmarks = current.benchmarks
+    by_model: dict[str, dict] = {}
+    for node_key, model_key, _name, commit, _scheme in current.earlier():
+        by_model.setdefault(model_key, {})[node_key] = (commit or "unknown")[:7]
+    links = {link.node_key: link for link in store.links(current.experiment_id)}
+    models = {n.key: n for n in store.nodes(list(by_model))}
+    evaluations = {e.node_key: e for e in store.evaluations(model_keys=list(by_model))}
+    rows = []
+    for model_key, evals in by_model.items():
+        node, link = models.get(model_key), links.get(model_key)
+        label = link.label if link else (node.name.split(":", 1)[-1] if node else model_key)
+        version = ", ".join(sorted(set(evals.values())))
+        stored = {evaluations[k].benchmark: _evaluation(evaluations[k]) for k in evals if k in evaluations}
+        metrics = {b: stored[b]["value"] if b in stored else None for b in benchmarks}
+        kind = link.role if link and link.role in _ORDER else kinds.get(node.kind if node else "", "custom")
+        rows.append({"name": f"{label} (earlier plan, {version})", "kind": kind,
+                     "datasets": list(link.datasets) if link else [], "k": link.k if link else None,
+                     "metrics": metrics, "mean": mean_of(metrics, benchmarks), "rank": None, "node": model_key,
+                     "evaluations": stored, "plan": f"earlier (program version {version})"})
+    rows.sort(key=lambda r: (_ORDER[r["kind"]], r["k"] or 0, r["name"]))
+    return rows
 
 
 def experiment_evaluations(store, experiment) -> dict[str, dict]:
@@ -152,14 +183,15 @@ def to_frame(table: dict):
     records, metric_names = [], set()
     for r in table["rows"]:
         head = {"name": r["name"], "kind": r["kind"], "datasets": "+".join(r["datasets"]), "k": r["k"],
-                "rank": r["rank"], "mean": r["mean"], "node": r["node"]}
+                "rank": r["rank"], "mean": r["mean"], "node": r["node"], **({"plan": r["plan"]} if "plan" in r else {})}
         for b in table["benchmarks"]:
             ev = r["evaluations"].get(b) or {}
             metric_names.update(ev.get("metrics") or {})
             records.append({**head, "benchmark": b, "dataset": ev.get("dataset"), "protocol": ev.get("protocol"),
                             "headline": ev.get("metric"), "value": ev.get("value"), "n_images": ev.get("n_images"),
                             **(ev.get("metrics") or {})})
-    columns = ROW_COLUMNS + EVAL_COLUMNS + sorted(metric_names)
+    columns = ROW_COLUMNS + (["plan"] if any("plan" in r for r in table["rows"]) else []) + EVAL_COLUMNS + \
+        sorted(metric_names)
     frame = pd.DataFrame.from_records(records, columns=columns)
     return frame.astype({"k": "Int64", "rank": "Int64", "n_images": "Int64", "mean": "float64",
                          "value": "float64", **{m: "float64" for m in metric_names}})
@@ -214,6 +246,14 @@ def run(args) -> int:
             from orchestrator.results.current import current_results_here
             current = current_results_here(store, located.config, experiment.id, "export")
         table = export_table(store, experiment, current)
+        earlier = current.earlier_summary() if current is not None else None
+        if args.all:
+            for row in table["rows"]:
+                row["plan"] = "current" if row["kind"] != "imported" else "imported"
+            if current is not None:
+                table["rows"] += earlier_rows(store, current)
+        elif earlier:
+            print(f"export: {earlier['note']}", file=sys.stderr)
         images = per_image_frame(store, table) if args.per_image else None
     finally:
         store.close()

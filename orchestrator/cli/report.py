@@ -82,15 +82,24 @@ def run(args) -> int:
             current = current_results_here(store, located.config, store.experiment(experiment).id, "report")
         data = load_report_data(store, experiment, benchmarks=benchmarks, per_image=ci,
                                 predictions=not args.no_figures, current=current)
+        earlier = current.earlier_summary() if current is not None else None   # results of an earlier plan
     finally:
         store.close()
     out = Path(args.out) if args.out else results / "reports"
     runs = [r.strip() for r in args.runs.split(",") if r.strip()] if args.runs else None
-    files = write_report(data, out, args.format, ci=ci, n_boot=args.boot, seed=args.seed,
-                         with_figures=not args.no_figures, runs=runs)
+    if earlier:
+        print(f"report: {earlier['note']}", file=sys.stderr)
+    try:
+        files = write_report(data, out, args.format, ci=ci, n_boot=args.boot, seed=args.seed,
+                             with_figures=not args.no_figures, runs=runs)
+    except ReportError as exc:
+        if earlier:   # an empty report of the current plan: say where the numbers are
+            raise ReportError(f"{exc} ({earlier['note']})") from None
+        raise
     if args.json:
         emit_json({"experiment": data.experiment, "format": args.format, "index": str(files.index),
-                   "tables": [str(p) for p in files.tables], "figures": [str(p) for p in files.figures]})
+                   "tables": [str(p) for p in files.tables], "figures": [str(p) for p in files.figures],
+                   **({"earlier_plan": earlier} if earlier else {})})
     else:
         print(f"report of {data.experiment!r}: {len(files.tables)} tables, {len(files.figures)} figure files "
               f"in {out} (index {files.index.name})", file=sys.stderr)

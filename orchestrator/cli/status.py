@@ -178,7 +178,30 @@ def snapshot(located, args) -> tuple[dict, list[str]]:
     for r in shown:
         counts[r["state"]] = counts.get(r["state"], 0) + 1
     obj = {"experiment": exp.name, "store": located.store_display, "counts": counts, "summary": summ, "nodes": shown}
-    return obj, render(exp.name, summ, shown, len(rows))
+    lines = render(exp.name, summ, shown, len(rows))
+    earlier = earlier_plan(located, exp.id)
+    if earlier:
+        obj["earlier_plan"] = earlier
+        lines.append(earlier["note"])
+    return obj, lines
+
+
+def earlier_plan(located, experiment_id: int) -> dict | None:
+    """The stored results of an earlier plan (`CurrentResults.earlier_summary`), when the configuration is at hand
+    and its data can be read here; looked at once per command (`--watch` repeats the rest)."""
+    if located.config is None:
+        return None
+    if not hasattr(located, "_earlier_plan"):
+        from orchestrator.results.current import current_results
+        from stereo.errors import StereoError
+        store = located.open_store()
+        try:
+            located._earlier_plan = current_results(store, located.config, experiment_id).earlier_summary()
+        except StereoError:
+            located._earlier_plan = None
+        finally:
+            store.close()
+    return located._earlier_plan
 
 
 def run(args) -> int:

@@ -110,10 +110,12 @@ def parse_dataset(r: Reader, value, path, *, benchmark: bool) -> DatasetConfig:
                 r.fail(path + ("metric",), f"unknown metric {metric!r}; known: {', '.join(METRICS)}")
     if root is None:
         root = r.base_dir / "data" / "pseudo" / name
-    mode = r.string(v.get("fingerprint") or "stat", path + ("fingerprint",))
+    mode = r.string(v.get("fingerprint") or "sample", path + ("fingerprint",))
     if mode not in FINGERPRINT_MODES:
-        r.fail(path + ("fingerprint",), f"expected {' or '.join(FINGERPRINT_MODES)}, got {mode!r} (content: hash "
-                                        f"every file's bytes, for file systems that do not keep mtimes)")
+        r.fail(path + ("fingerprint",), f"expected {' or '.join(FINGERPRINT_MODES)}, got {mode!r} (sample: a hash "
+                                        f"of three blocks per file; full: of every byte; content: every byte on "
+                                        f"every scan, for file systems that do not keep mtimes)")
+    mode = "sample" if mode == "stat" else mode   # the default's old name
     return DatasetConfig(name=name, label=label, format=fmt, root=root, options=options, metadata=dict(metadata),
                          benchmark=bench, metric=metric, synth=dict(synth) if synth else None, fingerprint=mode,
                          line=r.line(path), key=fmt_path(path),

@@ -17,7 +17,7 @@ from orchestrator.secrets import mask_url
 BENCHMARKS = ("kitti12", "kitti15", "middlebury", "eth3d")
 HEADLINE_METRIC = {"kitti12": "d1", "kitti15": "d1", "middlebury": "bad2", "eth3d": "bad1"}
 METRICS = ("epe", "d1", "bad1", "bad2", "bad3")
-FINGERPRINT_MODES = ("stat", "content")
+FINGERPRINT_MODES = ("sample", "full", "content", "stat")   # stereo.datasets.filehash; stat = sample
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ class DatasetConfig:
     benchmark: str | None = None
     metric: str | None = None
     synth: Mapping[str, Any] | None = None                     # a pseudo-stereo source synthesised by a plan node
-    fingerprint: str = "stat"                                  # stat (path, size, mtime) | content (file bytes)
+    fingerprint: str = "sample"     # content hashes of: sample (3 blocks per file) | full | content (uncached)
     line: int | None = None
     key: str = ""                                              # where it is configured: train[2], pretrain.dataset
     all_pixels: bool = False                                   # benchmark: score every GT pixel where masks lack

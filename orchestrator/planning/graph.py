@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from typing import Iterable
 
 KINDS = ("synth", "pretrain", "finetune", "mix", "segment", "evaluate")
+# How keys are derived, recorded on every stored node: "content-1" = dataset fingerprints by content (relative paths,
+# sizes, content hashes). Nodes stored before it have none; orchestrator.planning.earlier re-derives their keys.
+KEY_SCHEME = "content-1"
 TRAINING_KINDS = ("pretrain", "finetune", "mix")
 MODEL_ROLES = ("baseline", "single", "mix", "custom")
 
@@ -29,11 +32,12 @@ class PlanNode:
     ranking_id: int | None = None
     cost: float = 1.0                  # estimated duration, relative (critical-path priority)
     gpus: int = 1                      # accelerators the node wants (trainings: the configured gpus)
+    inputs: dict | None = field(default=None, repr=False, compare=False)   # what `key` hashes (content_key)
 
     def as_row(self) -> dict:
         return {"key": self.key, "kind": self.kind, "name": self.name, "spec": self.spec, "deps": self.deps,
                 "role": self.role, "label": self.label, "datasets": self.datasets, "k": self.k,
-                "ranking_id": self.ranking_id}
+                "ranking_id": self.ranking_id, "key_scheme": KEY_SCHEME}
 
 
 @dataclass

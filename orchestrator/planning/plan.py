@@ -132,7 +132,7 @@ class Planner:
                       "collection": collection_fingerprint(ds.synth["images_dir"], ds.synth.get("depth_dir"))}
             key = content_key(inputs)
             self._synth[ident] = PlanNode(
-                key=key, kind="synth", name=f"synth:{ds.label}", deps=[], role="synth", label=ds.label,
+                key=key, inputs=inputs, kind="synth", name=f"synth:{ds.label}", deps=[], role="synth", label=ds.label,
                 datasets=[ds.name], spec={"kind": "synth", "dataset": ds.to_spec(), "synth": dict(ds.synth)},
                 cost=0.05 * self.config.schedule("finetune").iters, gpus=0)
         return self._synth[ident]
@@ -189,7 +189,8 @@ class Planner:
                 "datasets": [d.to_spec() for d in datasets],
                 "synth": {d.name: self.synth_node(d).key for d in datasets if d.synth},
                 "schedule": sched.to_spec(), "seed": cfg.seed, "tracking": self.tracking(self._tag(name))}
-        return PlanNode(key=content_key(inputs), kind=kind, name=self._tag(name), spec=spec, deps=deps, role=role,
+        return PlanNode(key=content_key(inputs), inputs=inputs, kind=kind, name=self._tag(name), spec=spec, deps=deps,
+                        role=role,
                         label=self._tag(label, " "),
                         datasets=[d.name for d in datasets], k=k, ranking_id=ranking_id,
                         cost=float(sched.iters) * sched.batch_size, gpus=cfg.executor.gpus)
@@ -215,7 +216,8 @@ class Planner:
                 self._check_pretrain_checkpoint(ckpt)
             digest = file_digest(ckpt) if ckpt.is_file() else f"missing:{ckpt}"
             inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": digest}
-            return PlanNode(key=content_key(inputs), kind="pretrain", name=self._tag(f"pretrain:{label}"),
+            return PlanNode(key=content_key(inputs), inputs=inputs, kind="pretrain",
+                            name=self._tag(f"pretrain:{label}"),
                             spec={"kind": "pretrain", "model": self.model.to_spec(),
                                   "model_label": self.model.display, "checkpoint": str(ckpt)},
                             deps=[], role="baseline", label=self._tag(label, " "), datasets=[], cost=1.0, gpus=0)
@@ -273,7 +275,8 @@ class Planner:
             unmasked = self.unmasked(b)
             if unmasked:
                 inputs["all_pixels"] = spec["all_pixels"] = unmasked
-            out.append(PlanNode(key=content_key(inputs), kind="evaluate", name=f"eval:{short}{where}@{b.benchmark}",
+            out.append(PlanNode(key=content_key(inputs), inputs=inputs, kind="evaluate",
+                                name=f"eval:{short}{where}@{b.benchmark}",
                                 spec=spec, deps=[trained.key], role="eval", label=f"{short}{where}@{b.benchmark}",
                                 datasets=list(model.datasets),
                                 cost=0.02 * cfg.schedule("finetune").iters * cfg.schedule("finetune").batch_size,

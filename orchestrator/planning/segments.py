@@ -24,8 +24,12 @@ def segment_iterations(fractions: Iterable[float], iters: int) -> list[int]:
     return sorted({min(iters, max(1, round(float(f) * iters))) for f in fractions} - {iters})
 
 
+def segment_inputs(model_key: str, iteration: int) -> dict:
+    return {"kind": SEGMENT, "model": model_key, "iteration": int(iteration)}
+
+
 def segment_key(model_key: str, iteration: int) -> str:
-    return content_key({"kind": SEGMENT, "model": model_key, "iteration": int(iteration)})
+    return content_key(segment_inputs(model_key, iteration))
 
 
 def _segment(model: PlanNode, iteration: int, previous: PlanNode | None, start: int) -> PlanNode:
@@ -33,9 +37,10 @@ def _segment(model: PlanNode, iteration: int, previous: PlanNode | None, start: 
     spec = dict(model.spec, kind=SEGMENT, stop_at=iteration, segment_of=model.key,
                 resume=previous.key if previous else None)
     deps = list(model.deps) + ([previous.key] if previous else [])
-    return PlanNode(key=segment_key(model.key, iteration), kind=SEGMENT, name=f"{model.name}@{iteration}", spec=spec,
-                    deps=deps, role=SEGMENT, label=f"{model.label}@{iteration}", datasets=list(model.datasets),
-                    k=model.k, cost=float(iteration - start) * batch, gpus=model.gpus)
+    return PlanNode(key=segment_key(model.key, iteration), inputs=segment_inputs(model.key, iteration), kind=SEGMENT,
+                    name=f"{model.name}@{iteration}", spec=spec, deps=deps, role=SEGMENT,
+                    label=f"{model.label}@{iteration}", datasets=list(model.datasets), k=model.k,
+                    cost=float(iteration - start) * batch, gpus=model.gpus)
 
 
 def add_segments(planner, plan: Plan, model: PlanNode, fractions: Sequence[float]) -> list[PlanNode]:

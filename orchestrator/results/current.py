@@ -15,9 +15,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from orchestrator.config import ConfigError, ExperimentConfig
+from orchestrator.planning.earlier import adopt_earlier
 from orchestrator.planning.plan import Plan, Planner, PlanNode
 from orchestrator.results.ranking import Candidate, mean_of
 from orchestrator.results.stored import headline, measured_candidates
+from orchestrator.store import program_versions
 from stereo.errors import StereoError
 
 
@@ -78,6 +80,30 @@ class CurrentResults:
     mixes: list[PlanNode] = field(default_factory=list)   # MIX_k of mix_ranking that are in the store
     # the other configured models' baselines and mixes (several models: the strategy table's rows)
     other_models: list[tuple[PlanNode, list[PlanNode]]] = field(default_factory=list)
+    experiment_id: int | None = None
+    keys: set = field(default_factory=set)                 # every key the current configuration plans
+    rekeyed: dict = field(default_factory=dict)            # {earlier scheme: stored nodes moved to current keys}
+    _earlier: list | None = None
+
+    def earlier(self) -> list[tuple]:
+        """The stored results of an earlier plan (`Store.earlier_results`): done evaluations of the experiment (or
+        of none) whose keys the current configuration does not plan."""
+        if self._earlier is None:
+            self._earlier = self.store.earlier_results(self.experiment_id, self.keys)
+        return self._earlier
+
+    def earlier_summary(self) -> dict | None:
+        """{"results": N, "program_versions": [...], "note": "N results in this store belong to an earlier plan
+        (program version X) ..."} of `earlier`, or None when there is none."""
+        rows = self.earlier()
+        if not rows:
+            return None
+        versions = program_versions(rows)
+        verb = "belongs" if len(rows) == 1 else "belong"
+        note = (f"{len(rows)} result{'s' if len(rows) != 1 else ''} in this store {verb} to an earlier plan (program "
+                f"version {', '.join(versions)}): the current configuration plans other keys (its computation or "
+                f"configuration changed since); `orchestrate export --all` exports them, named so")
+        return {"results": len(rows), "program_versions": versions, "note": note}
 
     @property
     def benchmarks(self) -> list[str]:
@@ -154,6 +180,13 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     else:
         planner, plan, base, singles = planned
     others = [planner.for_model(m) for m in config.models[1:]]
+    other_models = [(p.pretrain(), []) for p in others]
+    combined = Plan().extend(plan)
+    for b, _ in other_models:
+        combined.add(b)
+        for e in planner.evaluations(b):
+            combined.add(e)
+    rekeyed = adopt_earlier(store, config, combined)   # old results whose inputs are proven equal: current keys
     basis = ranking_basis(planner, {name: node.key for name, node in singles.items()})
     stored = store.rankings(experiment_id, source="measured")
     problem = basis_problem(stored[0].basis, basis) if stored else "no ranking is stored yet"
@@ -161,9 +194,7 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     ranking = next((r for r in stored if basis_problem(r.basis, basis) is None), None)
     mix_ranking = _mix_ranking(store, experiment_id, ranking)
     mixes: list[PlanNode] = []
-    other_models = [(p.pretrain(), []) for p in others]
-    keys = set(plan.nodes) | {b.key for b, _ in other_models}
-    keys |= {e.key for b, _ in other_models for e in planner.evaluations(b)}
+    mixed = Plan()
     if mix_ranking is not None:
         order = []
         for entry in mix_ranking.entries:  # a dataset no longer configured ends the order (MIX_k lost its meaning)
@@ -177,11 +208,15 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
                 mix_plan, planned_mixes = p.mix_plan(order, len(order), mix_ranking.id)
             except ConfigError:
                 continue
-            keys |= set(mix_plan.nodes)
+            mixed.extend(mix_plan)
             if other is None:
                 mixes = planned_mixes
             else:
                 other[1].extend(planned_mixes)
+    for scheme, moved in adopt_earlier(store, config, mixed).items():
+        rekeyed[scheme] = rekeyed.get(scheme, 0) + moved
+    combined.extend(mixed)
+    keys = set(combined.nodes)
     nodes = {n.key: n for n in store.nodes(keys)}
     mixes = [m for m in mixes if m.key in nodes]
     other_models = [(b, [m for m in ms if m.key in nodes]) for b, ms in other_models]
@@ -190,7 +225,8 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     evaluations = {e.node_key: e for e in store.evaluations(model_keys=model_keys) if e.node_key in keys}
     return CurrentResults(store=store, config=config, planner=planner, plan=plan, baseline=base, singles=singles, nodes=nodes,
                           evaluations=evaluations, ranking=ranking, ranking_problem=problem,
-                          mix_ranking=mix_ranking, mixes=mixes, other_models=other_models)
+                          mix_ranking=mix_ranking, mixes=mixes, other_models=other_models,
+                          experiment_id=experiment_id, keys=keys, rekeyed=rekeyed)
 
 
 def current_results_here(store, config: ExperimentConfig, experiment_id: int, command: str) -> CurrentResults | None:

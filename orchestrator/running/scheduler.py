@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
+from orchestrator.planning.earlier import adopt_earlier
 from orchestrator.planning.graph import Plan, PlanNode, critical_path
 from orchestrator.planning.plan import check_runnable, code_version
 from orchestrator.running.display import Display, format_seconds
@@ -310,6 +311,8 @@ class Scheduler:
                     else:
                         report.failed[key] = errors.get(key) or view.state(key)
                 display.update(done, {}, force=True)
+                view.refresh()                        # read the log to its end (our own last records too), then
+                self.store.prune_changes(view.seq)   # prune what was consumed: a finished run leaves it short
                 return report
             time.sleep(self.poll)
 
@@ -416,6 +419,10 @@ def _terminate(signum, frame):
 def execute(config, store: Store, plan: Plan, experiment_id: int, *, retry_failed: bool = False,
             rerun: Iterable[str] = (), display: bool = True, executor: Executor | None = None) -> RunReport:
     """Store the plan's nodes, apply `--rerun`, and run what is not done yet."""
+    for scheme, moved in adopt_earlier(store, config, plan).items():
+        if display:
+            print(f"store: {moved} stored node(s) of an earlier key derivation ({scheme}) moved to their current "
+                  f"keys (same inputs, same computation)", file=sys.stderr)
     states = store.states(list(plan.nodes))
     if rerun or any(states.get(k) != DONE for k in plan.nodes):
         check_runnable(config)  # the model, training options and protocol, before anything is stored or started

@@ -53,6 +53,13 @@ class StateView:
         now = time.monotonic()
         self.gaps = {g: t for g, t in self.gaps.items() if now - t < GAP_SECONDS}
         changes = self.store.changes_since(self.seq, sorted(self.gaps))
+        first_new = next((c[0] for c in changes if c[0] > self.seq), None)
+        if first_new is not None and first_new > self.seq + 1 and self.store.first_change() > self.seq + 1:
+            # the changes after our position were pruned (another scheduler consumed them): a full look instead
+            self.seq = self.store.last_change()
+            self.gaps = {}
+            self.recheck(list(self.rows))
+            changes = self.store.changes_since(self.seq)
         for seq, key, state, owner, expires in changes:
             self.gaps.pop(seq, None)
             if seq > self.seq:

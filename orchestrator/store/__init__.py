@@ -12,7 +12,8 @@ folder. Passwords in URLs never appear in messages (`orchestrator.secrets`).
 
 The package: `schema` (the tables), `engine` (connection, transactions, retries), `versions` (creation and
 migration), and the queries grouped by who uses them: `experiments` (the planner), `leases` (the scheduler),
-`changes` (the change log), `results` (export, report, ranking), `rankings`. `Store` composes them.
+`changes` (the change log), `results` (export, report, ranking), `rankings`, `rekeys` (old results kept
+visible). `Store` composes them.
 """
 from __future__ import annotations
 
@@ -21,16 +22,19 @@ from orchestrator.store.engine import StoreError, StoreUnavailable
 from orchestrator.store.experiments import ExperimentQueries
 from orchestrator.store.leases import LeaseQueries
 from orchestrator.store.rankings import RankingQueries
+from orchestrator.store.rekeys import RekeyQueries, program_versions
 from orchestrator.store.results import ResultQueries, identity_of
 from orchestrator.store.schema import (DONE, FAILED, INTERRUPTED, PENDING, RUNNING, STATES, Attempt, Base,
                                        DatasetStats, Evaluation, Experiment, ExperimentNode, ImageMetric,
-                                       ImportedResult, Meta, Node, NodeChange, Prediction, Ranking)
+                                       ImportedResult, Meta, Node, NodeChange, Prediction, Ranking, Rekey)
 from orchestrator.store.versions import SCHEMA_VERSION, SchemaVersions
 
 __all__ = ["Store", "StoreError", "StoreUnavailable", "SCHEMA_VERSION", "STATES", "PENDING", "RUNNING", "DONE",
            "FAILED", "INTERRUPTED", "Attempt", "Base", "DatasetStats", "Evaluation", "Experiment", "ExperimentNode",
-           "ImageMetric", "ImportedResult", "Meta", "Node", "NodeChange", "Prediction", "Ranking", "identity_of"]
+           "ImageMetric", "ImportedResult", "Meta", "Node", "NodeChange", "Prediction", "Ranking", "Rekey", "identity_of",
+           "program_versions"]
 
 
-class Store(ExperimentQueries, LeaseQueries, ChangeQueries, ResultQueries, RankingQueries, SchemaVersions):
+class Store(ExperimentQueries, LeaseQueries, ChangeQueries, ResultQueries, RankingQueries, RekeyQueries,
+            SchemaVersions):
     """Typed access to the store. Open with `Store(url)`; every method runs in its own short transaction."""

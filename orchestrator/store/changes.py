@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Iterable, Sequence
 
-from sqlalchemy import func, or_, select
+from sqlalchemy import delete, func, or_, select
 
 from orchestrator.store.engine import StoreBase, retrying
 from orchestrator.store.schema import Node, NodeChange
@@ -39,3 +39,20 @@ class ChangeQueries(StoreBase):
             return [tuple(r) for r in s.execute(
                 select(NodeChange.seq, NodeChange.node_key, NodeChange.state, NodeChange.lease_owner,
                        NodeChange.lease_expires).where(cond).order_by(NodeChange.seq)).all()]
+
+    @retrying
+    def first_change(self) -> int:
+        """The oldest change number still kept (0 for none): a reader whose position is below it missed pruned
+        changes and takes a full look instead (`prune_changes`)."""
+        with self.session() as s:
+            return s.scalar(select(func.min(NodeChange.seq))) or 0
+
+    @retrying
+    def prune_changes(self, upto: int) -> int:
+        """Delete the changes numbered up to `upto` (what the scheduler that calls it has consumed), always
+        keeping the newest row so that numbering goes on upwards. Another reader still behind `upto` notices
+        (`first_change`) and reads the leases afresh. Returns the rows deleted."""
+        with self.session() as s:
+            newest = s.scalar(select(func.max(NodeChange.seq))) or 0
+            res = s.execute(delete(NodeChange).where(NodeChange.seq <= min(upto, newest - 1)))
+            return res.rowcount or 0

@@ -45,14 +45,16 @@ class ExperimentQueries(StoreBase):
     def add_nodes(self, nodes: Iterable[dict], experiment_id: int | None = None) -> None:
         """Insert nodes that are new (existing keys keep their state and results) and link them to the experiment.
 
-        Each dict: key, kind, name, spec, deps; optionally role, label, datasets, k, ranking_id (the link).
+        Each dict: key, kind, name, spec, deps; optionally key_scheme, and role, label, datasets, k, ranking_id
+        (the link).
         Safe when several orchestrators add the same plan at once."""
         nodes = list(nodes)
         now = time.time()
         with self.session() as s:
             self._insert_ignore(s, Node.__table__, [
                 {"key": n["key"], "kind": n["kind"], "name": n["name"], "spec": n["spec"], "deps": list(n["deps"]),
-                 "state": PENDING, "attempts": 0, "created_at": now} for n in nodes])
+                 "state": PENDING, "attempts": 0, "created_at": now, "key_scheme": n.get("key_scheme")}
+                for n in nodes])
             if experiment_id is None:
                 return
             links = [{"experiment_id": experiment_id, "node_key": n["key"], "role": n.get("role", n["kind"]),

@@ -55,6 +55,8 @@ class Node(Base):
     job_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     run_dir: Mapped[str | None] = mapped_column(Text, nullable=True)
     result: Mapped[dict | None] = mapped_column(JSON, nullable=True)   # the job's result.json
+    # how the key was derived (orchestrator.planning.plan.KEY_SCHEME); NULL: by a program from before revision 0005
+    key_scheme: Mapped[str | None] = mapped_column(String(32), nullable=True)
 
 
 class Attempt(Base):
@@ -181,6 +183,17 @@ class StepTiming(Base):
     train_step_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     eval_s: Mapped[float | None] = mapped_column(Float, nullable=True)
     measured_at: Mapped[float] = mapped_column(Float)
+
+
+class Rekey(Base):
+    """A stored node moved to the key the current program derives for it, its inputs proven equal
+    (`orchestrator.planning.earlier`): `scheme` names the earlier derivation its old key came from."""
+    __tablename__ = "rekeys"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    old_key: Mapped[str] = mapped_column(String(64), index=True)
+    new_key: Mapped[str] = mapped_column(String(64))
+    scheme: Mapped[str] = mapped_column(String(64))
+    at: Mapped[float] = mapped_column(Float)
 
 
 Index("ix_nodes_state_lease", Node.state, Node.lease_expires)

@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping, Sequence, TypedDict
 
 import numpy as np
 
+from stereo.datasets.filehash import canonical_mode, hash_cache
 from stereo.errors import DatasetError, FormatError
 
 
@@ -136,19 +137,7 @@ def check_sample(sample: Sample, where: str) -> Sample:
     return sample
 
 
-FINGERPRINT_MODES = ("stat", "content")
-
-
-def _file_token(path: Path, root: Path, mode: str) -> str:
-    """One file's part of a dataset fingerprint: relative path, size, and mtime (ns) or a content hash."""
-    try:
-        rel = os.path.relpath(path, root)
-        st = os.stat(path)
-    except (OSError, ValueError):
-        return f"\0{path}\0-1"
-    if mode == "stat":
-        return f"\0{rel}\0{st.st_size}\0{st.st_mtime_ns}"
-    return f"\0{rel}\0{st.st_size}\0{file_sha256(path)}"
+FINGERPRINT_MODES = ("sample", "full", "content", "stat")   # stat: the default's old name (= sample)
 
 
 def file_sha256(path) -> str:
@@ -218,18 +207,37 @@ class StereoDataset:
             return []
         return [f.name for f in self.files if not f.extra.get("mask")]
 
-    def fingerprint(self, mode: str = "stat") -> str:
-        """Hash of the file list: every file's path relative to root, size and modification time (ns), so an edit
-        in place that keeps the byte size still changes it; `mode="content"` hashes the files' bytes instead of
-        the mtimes (for file systems that do not keep them). One `stat` per file in the default mode.
+    def fingerprint(self, mode: str = "sample") -> str:
+        """Hash of the dataset's content: every file's path relative to root, size and content hash
+        (`stereo.datasets.filehash`: `sample` by default, `full` or `content` for every byte). Modification times
+        and inodes only tell the per-machine hash cache that a file is unchanged: copying or moving the data
+        (new mtimes, another root, another machine) keeps the fingerprint; an edit changes it.
 
-        Used in the orchestrator's content keys; moving a dataset to another root (keeping mtimes) keeps it.
-        """
+        Used in the orchestrator's content keys."""
         if mode not in FINGERPRINT_MODES:
             raise DatasetError(self.name, f"unknown fingerprint mode {mode!r}; known: {', '.join(FINGERPRINT_MODES)}")
-        h = hashlib.sha256(f"{self.family.id}\0{mode}".encode())
+        mode = canonical_mode(mode)
+        listed: list[tuple[str, list[tuple[str, Path, os.stat_result | None]]]] = []
+        present: list[tuple[Path, os.stat_result]] = []
         for files in self.files:
-            h.update(files.name.encode())
+            entries = []
             for path in files.paths():
-                h.update(_file_token(path, self.root, mode).encode())
+                try:
+                    rel = os.path.relpath(path, self.root)
+                except ValueError:   # another drive (Windows)
+                    rel = str(path)
+                try:
+                    st = os.stat(path)
+                except OSError:
+                    st = None
+                entries.append((rel, path, st))
+                if st is not None:
+                    present.append((path, st))
+            listed.append((files.name, entries))
+        hashes = iter(hash_cache().hashes(present, mode))
+        h = hashlib.sha256(f"{self.family.id}\0content:{mode}".encode())
+        for name, entries in listed:
+            h.update(name.encode())
+            for rel, path, st in entries:
+                h.update((f"\0{rel}\0-1" if st is None else f"\0{rel}\0{st.st_size}\0{next(hashes)}").encode())
         return h.hexdigest()[:16]

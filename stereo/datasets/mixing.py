@@ -109,7 +109,7 @@ class MixedDataset:
             counts += np.bincount(np.searchsorted(edges, picks, side="right"), minlength=len(counts))[:len(counts)]
         return counts
 
-    def fingerprint(self, mode: str = "stat") -> str:
+    def fingerprint(self, mode: str = "sample") -> str:
         """Hash of the children's fingerprints in order (and the shares when weighted): content only, like
         `StereoDataset.fingerprint`, so renaming a dataset in the configuration keeps the mix's key."""
         h = hashlib.sha256(b"weighted" if self.shares is not None else b"concat")

@@ -24,6 +24,7 @@ from typing import Callable, Iterable, Sequence
 import cv2
 import numpy as np
 
+from stereo.datasets.filehash import hash_cache
 from stereo.errors import DatasetError, FormatError, StereoError
 from stereo.io import read_image
 from stereo.pseudo import layout
@@ -351,17 +352,19 @@ NON_RESULT_KEYS = ("workers",)
 
 
 def collection_fingerprint(images_dir, depth_dir=None) -> str:
-    """Hash of the input collection (image and depth file names, sizes and modification times): with the result-deciding
-    synth options, what a plan node's key needs so that changed inputs re-synthesise."""
-    h = hashlib.sha256()
-    for name, path in list_images(images_dir):
-        st = path.stat()
-        h.update(f"i\0{name}\0{path.suffix}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+    """Hash of the input collection (image and depth file names, sizes and content hashes, cached per machine by
+    stat: `stereo.datasets.filehash`): with the result-deciding synth options, what a plan node's key needs so
+    that changed inputs re-synthesise and copied inputs do not."""
+    entries = [("i", f"{name}\0{path.suffix}", path) for name, path in list_images(images_dir)]
     if depth_dir is not None and Path(depth_dir).is_dir():
         root = Path(depth_dir)
-        for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
-            st = path.stat()
-            h.update(f"d\0{path.relative_to(root).as_posix()}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+        entries += [("d", path.relative_to(root).as_posix(), path) for path in
+                    sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith("."))]
+    stats = [(path, path.stat()) for _, _, path in entries]
+    hashes = hash_cache().hashes(stats, "sample")
+    h = hashlib.sha256(b"content:sample")
+    for (tag, name, _), (_, st), digest in zip(entries, stats, hashes):
+        h.update(f"{tag}\0{name}\0{st.st_size}\0{digest}\0".encode())
     return h.hexdigest()[:16]
 
 

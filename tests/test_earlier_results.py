@@ -1,0 +1,179 @@
+"""Old results stay visible (issue 18.4, 19.1): a user's store made by a released program, opened by this one with
+the same configuration and the same files.
+
+- The previous release (ca3bff3, mtime fingerprints) and 3ae9798: every node is moved to the key this program
+  derives (the inputs are proven equal: the same files with the same mtimes), so `export` and `rank` find all
+  results and run nothing.
+- Before the model renames (42ccf09): the computation changed, nothing is moved; `status`, `export` and `report`
+  say how many results belong to an earlier plan and which program made them, `export --all` exports them.
+- The previous release's store with the data copied since (new mtimes): not provable, an earlier plan too.
+
+The stores are tests/fixtures/stores/ (README there); the demo corpus is rendered again (deterministic: the same
+bytes) and given the mtimes the run saw."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+from sqlalchemy import text
+
+from test_postgres_store import pg_url  # noqa: F401  (fixture: a fresh PostgreSQL schema per test)
+
+from orchestrator.cli import main
+from orchestrator.store import DONE, Store
+
+FIXTURES = Path(__file__).parent / "fixtures" / "stores"
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> Path:
+    from orchestrator.demo.corpus import build_demo_corpus
+    root = tmp_path_factory.mktemp("rendered") / "demo-data"
+    build_demo_corpus(root, quick=True)
+    return root
+
+
+def users_store(tmp_path: Path, corpus: Path, stem: str, *, keep_mtimes: bool = True) -> tuple[Path, Path]:
+    """(configuration, results folder) of fixture `stem` as its user has them: the store, and the data where the
+    configuration says (here: a copy of the rendered corpus, with the run's mtimes unless `keep_mtimes` is off)."""
+    listed = json.loads((FIXTURES / f"{stem}.data.json").read_text())
+    data = tmp_path / "demo-data"
+    shutil.copytree(corpus, data)
+    for rel, (size, mtime) in listed["files"].items():
+        assert (data / rel).stat().st_size == size, rel     # the same corpus the released program rendered
+        if keep_mtimes:
+            os.utime(data / rel, ns=(mtime, mtime))
+    results = tmp_path / "results"
+    results.mkdir()
+    shutil.copy(FIXTURES / f"{stem}.db", results / "experiments.db")
+    config = tmp_path / "demo.yaml"
+    config.write_text((FIXTURES / f"{stem}.yaml").read_text().replace(listed["demo_data"], str(data)))
+    return config, results
+
+
+def stored_values(stem: str) -> dict[tuple[str, str], float]:
+    """{(trained row's node name, benchmark): headline value} as the released program stored them."""
+    with sqlite3.connect(FIXTURES / f"{stem}.db") as con:
+        return {(name, bench): value for name, bench, value in con.execute(
+            "SELECT m.name, e.benchmark, e.value FROM evaluations e JOIN nodes m ON m.key = e.model_key")}
+
+
+def run(capsys, config: Path, results: Path, *args: str) -> tuple[int, str, str]:
+    code = main(["--config", str(config), "--results", str(results), *args])
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def _node_name(row: dict, config: Path) -> str:
+    import yaml
+    raw = yaml.safe_load(config.read_text())
+    if row["kind"] == "baseline":
+        return f"pretrain:{raw['pretrain']['label']}"
+    if row["kind"] == "single":
+        return "finetune:" + next(d["label"] for d in raw["train"] if d["name"] == row["name"])
+    return f"mix:{row['k']}"
+
+
+@pytest.mark.parametrize("stem", ["schema2-ca3bff3", "schema1-attempts-3ae9798"])
+def test_a_released_store_is_moved_to_the_current_keys(stem, tmp_path, corpus, capsys):
+    config, results = users_store(tmp_path, corpus, stem)
+    code, out, err = run(capsys, config, results, "export", "--json")
+    assert code == 0 and "earlier plan" not in err
+    rows = [r for r in json.loads(out)["rows"] if r["kind"] != "imported"]
+    released = stored_values(stem)
+    assert len(rows) == 13 and len(released) == 52               # SF, 11 fine-tunes, MIX 1; 4 benchmarks each
+    for row in rows:
+        name = _node_name(row, config)
+        assert row["metrics"] == {b: pytest.approx(released[(name, b)]) for b in row["metrics"]}, name
+    store = Store(f"sqlite:///{results / 'experiments.db'}")
+    assert len(store.rekeyed()) == 65 and {r.scheme for r in store.rekeyed()} == {"mtime-fingerprints"}
+    assert store.earlier_candidates() == 0 and store.counts() == {DONE: 65}
+    store.close()
+    code, out, err = run(capsys, config, results, "rank", "--json")    # the current plan finds every node done
+    assert code == 0 and "(0 run now)" in err
+    code, out, err = run(capsys, config, results, "mix", "--up-to", "1", "--no-run", "--json")
+    assert code == 0 and "(0 run now)" in err
+
+
+def test_a_store_from_before_the_renames_is_an_earlier_plan(tmp_path, corpus, capsys):
+    stem = "schema1-42ccf09"
+    config, results = users_store(tmp_path, corpus, stem)
+    note = "52 results in this store belong to an earlier plan (program version 42ccf09)"
+    code, out, err = run(capsys, config, results, "export", "--json")
+    assert code == 0 and note in err
+    assert all(v is None for r in json.loads(out)["rows"] for v in r["metrics"].values())   # the current plan's
+    code, out, err = run(capsys, config, results, "export", "--all", "--json")
+    rows = json.loads(out)["rows"]
+    earlier = [r for r in rows if r.get("plan") == "earlier (program version 42ccf09)"]
+    assert len(earlier) == 13 and all(r["name"].endswith(" (earlier plan, 42ccf09)") for r in earlier)
+    released = stored_values(stem)
+    with sqlite3.connect(FIXTURES / f"{stem}.db") as con:
+        by_key = dict(con.execute("SELECT key, name FROM nodes"))
+    for row in earlier:
+        assert row["metrics"] == {b: pytest.approx(released[(by_key[row["node"]], b)]) for b in row["metrics"]}
+    assert {r["plan"] for r in rows} == {"current", "earlier (program version 42ccf09)"}
+    code, out, err = run(capsys, config, results, "status")
+    assert code == 0 and note in out
+    code, out, err = run(capsys, config, results, "status", "--json")
+    assert json.loads(out)["earlier_plan"]["results"] == 52
+    code, out, err = run(capsys, config, results, "report", "--no-figures")   # the current plan has no result
+    assert code == 2 and "no result on benchmark" in err and note in err
+    store = Store(f"sqlite:///{results / 'experiments.db'}")
+    assert store.rekeyed() == [] and store.counts() == {DONE: 65}     # nothing moved, nothing lost
+    store.close()
+
+
+def test_data_copied_since_cannot_be_proven_equal(tmp_path, corpus, capsys):
+    """The previous release keyed the files' mtimes: after `cp -r` its keys cannot be re-derived, so its results
+    are an earlier plan's (and from now on, content fingerprints keep keys through copies)."""
+    config, results = users_store(tmp_path, corpus, "schema2-ca3bff3", keep_mtimes=False)
+    code, out, err = run(capsys, config, results, "export")
+    assert code == 0 and "52 results in this store belong to an earlier plan (program version ca3bff3)" in err
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def url(request, tmp_path):
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'experiments.db'}"
+    return request.getfixturevalue("pg_url")
+
+
+def test_rekey_moves_a_node_with_everything_that_names_it(url):
+    store = Store(url)
+    exp = store.upsert_experiment("e", "stereo-anything", ["eth3d"], {})
+    store.add_nodes([{"key": "old-m", "kind": "finetune", "name": "finetune:A", "spec": {}, "deps": [],
+                      "role": "single", "label": "A", "datasets": ["A"]},
+                     {"key": "old-e", "kind": "evaluate", "name": "eval:A@eth3d", "spec": {}, "deps": ["old-m"],
+                      "role": "eval", "label": "A@eth3d"},
+                     {"key": "new-m", "kind": "finetune", "name": "finetune:A", "spec": {}, "deps": [],
+                      "role": "single", "label": "A-new"}], exp)
+    for key in ("old-m", "old-e"):
+        assert store.claim(key, "o", 60)
+    assert store.finish("old-m", "o", DONE, result={"outputs": {"checkpoint": "/runs/old-m/final.pt"}})
+    assert store.finish("old-e", "o", DONE, evaluation={
+        "model_key": "old-m", "benchmark": "eth3d", "dataset": "E", "protocol": "p", "metric": "bad1",
+        "value": 2.5, "mean": {"bad1": 2.5}, "images": [{"name": "a", "bad1": 2.5}]})
+    store.add_ranking(exp, [{"dataset": "A", "rank": 1, "node": "old-m"}], [], basis={"finetunes": {"A": "old-m"}})
+    moved = store.rekey({"old-m": "new-m", "old-e": "new-e", "absent": "x"}, "test-scheme", "content-1")
+    assert moved == {"old-m": "new-m", "old-e": "new-e"}       # new-m was pending: the done result takes its place
+    assert store.node("old-m") is None and store.node("new-m").state == DONE
+    assert store.node("new-m").result["outputs"]["checkpoint"] == "/runs/old-m/final.pt"
+    assert store.node("new-e").deps == ["new-m"] and store.node("new-e").key_scheme == "content-1"
+    [ev] = store.evaluations(model_keys=["new-m"])
+    assert ev.node_key == "new-e" and [im.metrics for im in store.image_metrics(ev.id)] == [{"bad1": 2.5}]
+    assert {link.node_key: link.label for link in store.links(exp)} == {"new-m": "A", "new-e": "A@eth3d"}
+    assert store.ranking(exp).entries[0]["node"] == "new-m" and store.ranking(exp).basis["finetunes"] == {"A": "new-m"}
+    assert [a.node_key for a in store.attempts()] == ["new-m", "new-e"]
+    assert [(r.old_key, r.new_key, r.scheme) for r in store.rekeyed()] == [("old-m", "new-m", "test-scheme"),
+                                                                           ("old-e", "new-e", "test-scheme")]
+    assert store.rekey({"new-m": "newer"}, "s", "content-1") == {"new-m": "newer"}
+    store.add_nodes([{"key": "run", "kind": "finetune", "name": "x", "spec": {}, "deps": []}])
+    assert store.claim("run", "o", 60)
+    assert store.rekey({"newer": "run"}, "s", "content-1") == {}   # a running node is never replaced
+    with store.engine.connect() as conn:
+        assert conn.execute(text("SELECT count(*) FROM nodes")).scalar() == 3
+    store.close()
