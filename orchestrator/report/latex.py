@@ -3,7 +3,7 @@ standalone document that includes every table and figure.
 
 The document needs only the packages of `REQUIRED_STY` (Debian/Ubuntu: texlive-latex-recommended,
 texlive-latex-extra, texlive-fonts-recommended); Latin Modern (T1) is used when installed (Debian: lmodern, only
-recommended by TeX Live), Computer Modern otherwise, where `\_` is the typewriter font's underscore glyph (the
+recommended by TeX Live), Computer Modern otherwise, where `\\_` is the typewriter font's underscore glyph (the
 OT1 default draws a rule, which a PDF's text would lose). Glyph-to-Unicode maps are switched on so that the
 PDF's text (pdftotext, copy and paste) keeps the numbers, dashes and ligatures."""
 from __future__ import annotations
