@@ -147,7 +147,7 @@ SCHEMA_CAN_SAY = [
     ({"train.0.format": "kitti2099"}, "unknown dataset format"),
     ({"train.0.root": DELETE}, "missing value for 'root'"),
     ({"train.0.metric": "d1"}, "unknown key 'metric'"),            # a benchmark's key on a training set
-    ({"train.0.fingerprint": "mtime"}, "expected stat or content, got 'mtime'"),
+    ({"train.0.fingerprint": "mtime"}, "expected sample, full or content, got 'mtime'"),
     ({"train.0.options.pass": "dirty"}, "expected 'clean' or 'final'"),
     ({"train.0.options.resolution": "X"}, "expected Q, H or F"),
     ({"train.0.options.subset": "yes"}, "expected true or false"),

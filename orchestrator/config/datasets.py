@@ -45,9 +45,10 @@ DATASET = Section("A dataset: where it is, how to read it, how it is named in ta
     "synth": Key("a pseudo-stereo source made from monocular images by a plan node (arguments of "
                  "stereo.pseudo.synthesize; folders relative to this file)", "object", nullable=True,
                  schema=_synth_keys),
-    "fingerprint": Key("how the file list is fingerprinted: stat (path, size, mtime) or content (every file's "
-                       "bytes, for file systems that do not keep mtimes)", "string", nullable=True,
-                       enum=FINGERPRINT_MODES),
+    "fingerprint": Key("how each file's content is hashed for the dataset's identity (cached per machine by stat): "
+                       "sample (size and three 64 KiB blocks; the default), full (every byte) or content (every "
+                       "byte on every scan, for file systems that do not keep mtimes); stat is sample's old name",
+                       "string", nullable=True, enum=FINGERPRINT_MODES),
 }, rules=({"anyOf": [{"required": ["root"]}, {"required": ["synth"]}]},), name="dataset")
 
 BENCHMARK = DATASET.plus({
@@ -112,9 +113,9 @@ def parse_dataset(r: Reader, value, path, *, benchmark: bool) -> DatasetConfig:
         root = r.base_dir / "data" / "pseudo" / name
     mode = r.string(v.get("fingerprint") or "sample", path + ("fingerprint",))
     if mode not in FINGERPRINT_MODES:
-        r.fail(path + ("fingerprint",), f"expected {' or '.join(FINGERPRINT_MODES)}, got {mode!r} (sample: a hash "
-                                        f"of three blocks per file; full: of every byte; content: every byte on "
-                                        f"every scan, for file systems that do not keep mtimes)")
+        r.fail(path + ("fingerprint",), f"expected sample, full or content, got {mode!r} (sample: a hash of three "
+                                        f"blocks per file; full: of every byte; content: every byte on every scan, "
+                                        f"for file systems that do not keep mtimes; stat: sample's old name)")
     mode = "sample" if mode == "stat" else mode   # the default's old name
     return DatasetConfig(name=name, label=label, format=fmt, root=root, options=options, metadata=dict(metadata),
                          benchmark=bench, metric=metric, synth=dict(synth) if synth else None, fingerprint=mode,
