@@ -1,5 +1,6 @@
 """Statistics shared by the ranking rules, the budget strategies and the report: the paired bootstrap over
-benchmark images (replicate means, intervals, rank probabilities). Below all three; plain numpy.
+benchmark images (replicate means, intervals, rank probabilities) and the agreement of two orders (Kendall's
+tau). Below all three; plain numpy.
 
 Published tables give one number per benchmark; the per-image metrics in the store say how much of a
 difference is noise. Images are resampled per benchmark with one seeded generator, the same resample for every
@@ -130,3 +131,14 @@ def bootstrap(rows: Sequence[Scored], benchmarks: list[str], *, n_boot: int = 10
     return Bootstrap(n_boot=n_boot, level=level, mean_interval=intervals[:len(rows)],
                      benchmark_interval=per_bench[:len(rows)], rank_probability=rank_probability,
                      beats_next=beats_next, baseline_interval=intervals[len(rows)] if baseline is not None else None)
+
+
+def kendall_tau(order: Sequence[str], reference: Sequence[str]) -> float | None:
+    """Kendall's tau between two orders of the same items (those in both; no ties): 1 identical, -1 reversed."""
+    common = [x for x in order if x in set(reference)]
+    pos = {x: i for i, x in enumerate(x for x in reference if x in set(common))}
+    n = len(common)
+    if n < 2:
+        return None
+    concordant = sum(1 if pos[common[i]] < pos[common[j]] else -1 for i in range(n) for j in range(i + 1, n))
+    return concordant / (n * (n - 1) / 2)

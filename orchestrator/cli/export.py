@@ -49,6 +49,11 @@ def register(subparsers) -> None:
                    help="file format (default: from the --out suffix, else csv)")
     p.add_argument("--out", default=None, metavar="FILE", help="write to FILE instead of stdout")
     p.add_argument("--per-image", action="store_true", help="one line per image of every evaluation")
+    p.add_argument("--curves", action="store_true",
+                   help="the learning curves instead: one line per fine-tune, evaluated iteration and benchmark "
+                        "(experiment, model, dataset, replicate, iteration, fraction, benchmark, metric, value, "
+                        "iters, batch, node, image); with --per-image also one line per image. The format "
+                        "`budget simulate --curves FILE` reads (csv or parquet)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout (same as --format json)")
     p.add_argument("--all", action="store_true",
                    help="also the results of earlier plans (made by an earlier program version or configuration): "
@@ -227,6 +232,53 @@ def output_format(args) -> str:
     return suffix if suffix in FORMATS else "csv"
 
 
+def recorded_curves(located, command: str):
+    """The configured experiment's recorded learning curves (`orchestrator.results.curves.stored_curves`)."""
+    from orchestrator.results.current import current_results
+    from orchestrator.results.curves import stored_curves
+    if located.config is None:
+        raise StereoError(f"{command} reads the curves of the configured fine-tunes: give --config FILE (or run "
+                          f"it in the folder of the experiment's configuration)")
+    store = located.open_store()
+    try:
+        experiment = located.stored_experiment(store)
+        current = current_results(store, located.config, experiment.id)
+        return stored_curves(store, located.config, experiment.id, current.singles)
+    finally:
+        store.close()
+
+
+def _write(args, fmt: str, obj_or_frame, what: str, n_lines: int | None = None) -> int:
+    """Write a JSON object (fmt json) or a frame (csv, parquet) to --out or stdout."""
+    if fmt == "json":
+        if args.out:
+            Path(args.out).write_text(json_text(obj_or_frame, indent=1) + "\n")
+        else:
+            emit_json(obj_or_frame)
+        return 0
+    frame = obj_or_frame
+    if fmt == "parquet":
+        frame.to_parquet(args.out, index=False)
+    elif args.out:
+        frame.to_csv(args.out, index=False)
+    else:
+        sys.stdout.write(frame.to_csv(index=False))
+    if args.out:
+        print(f"exported {len(frame)} {what} to {args.out} ({fmt})", file=sys.stderr)
+    return 0
+
+
+def _export_curves(args, fmt: str, located) -> int:
+    """`export --curves`: the current configuration's recorded learning curves (orchestrator.results.curves)."""
+    from orchestrator.results.curves import curve_records, curves_frame
+    curves = recorded_curves(located, "export --curves")
+    if fmt == "json":
+        return _write(args, fmt, {"experiment": curves.experiment,
+                                  "points": curve_records(curves, per_image=args.per_image)}, "")
+    return _write(args, fmt, curves_frame([curves], per_image=args.per_image),
+                  f"curve lines of {curves.experiment!r}")
+
+
 def run(args) -> int:
     from orchestrator.cli._locate import locate
     fmt = output_format(args)
@@ -238,6 +290,8 @@ def run(args) -> int:
         except ImportError:
             raise StereoError("--format parquet needs pyarrow: pip install -e '.[parquet]'") from None
     located = locate(args)
+    if args.curves:
+        return _export_curves(args, fmt, located)
     store = located.open_store()
     try:
         experiment = located.stored_experiment(store)
@@ -263,18 +317,6 @@ def run(args) -> int:
     if fmt == "json":
         obj = table if images is None else {"experiment": table["experiment"],
                                             "images": json.loads(images.to_json(orient="records"))}
-        if args.out:
-            Path(args.out).write_text(json_text(obj, indent=1) + "\n")
-        else:
-            emit_json(obj)
-        return 0
-    frame = images if images is not None else to_frame(table)
-    if fmt == "parquet":
-        frame.to_parquet(args.out, index=False)
-    elif args.out:
-        frame.to_csv(args.out, index=False)
-    else:
-        sys.stdout.write(frame.to_csv(index=False))
-    if args.out:
-        print(f"exported {len(frame)} lines of {table['experiment']!r} to {args.out} ({fmt})", file=sys.stderr)
-    return 0
+        return _write(args, fmt, obj, "")
+    return _write(args, fmt, images if images is not None else to_frame(table),
+                  f"lines of {table['experiment']!r}")

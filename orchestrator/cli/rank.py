@@ -95,7 +95,8 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
 def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, dict]:
     """Every fine-tune to the end of its schedule (a run paused by halving continues from its last segment)."""
     from orchestrator.planning.plan import plan_rank
-    from orchestrator.results.budget import budget_figures, stored_fractions
+    from orchestrator.results.budget import budget_figures
+    from orchestrator.results.curves import stored_fractions
     from orchestrator.results.ranking import rank
     from orchestrator.results.stored import measured_candidates
     from orchestrator.running.scheduler import execute, summarize

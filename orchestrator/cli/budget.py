@@ -1,0 +1,119 @@
+"""`orchestrate budget simulate`: budget strategies replayed on recorded learning curves (never trains, never
+writes to the store): each strategy's compute, the ranking it returns and its fidelity to the full ranking."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from orchestrator.cli.common import emit_json
+from stereo.errors import StereoError
+
+EPILOG = """\
+Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no):
+  full                          every fine-tune to the end
+  topk:k=3,f=0.1                all to fraction f (default: the smallest recorded), then the k best to the end
+  halving:eta=3,keep=3          successive halving as `rank --budget halving` runs it (confidence=yes: stop only
+                                datasets confidently worse than the K-th best; level=0.95, n_boot=1000, seed=0)
+  halving:confidence=no         plain successive halving: stop every dataset below the K-th
+  halving:rungs=0.25/0.5        decide at these fractions (default: the recorded ones below 1, else 1/eta^2, 1/eta)
+
+Curves: the experiment's own (the store of --config / --results), or --curves FILE in the format of
+`orchestrate export --curves [--per-image]` (per-image lines let the confidence rule resample images).
+Fidelity is against the full ranking of the other replicates' final points where the file has several
+replicates, else of the same replicate's (the JSON's "reference" says which).
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "budget", help="budget strategies replayed on recorded learning curves: compute, fidelity",
+        description="Budget strategies for the ranking, replayed offline on recorded learning curves.")
+    sub = p.add_subparsers(dest="budget_command", metavar="COMMAND", required=True)
+    s = sub.add_parser(
+        "simulate", help="replay strategies on recorded curves: compute, ranking, Kendall's tau, top-k, regret",
+        description="Replay budget strategies on recorded learning curves with the same code `rank --budget` "
+                    "runs, and report for each its compute (iterations x batch against the full budget), the "
+                    "ranking it returns and its fidelity to the full ranking (Kendall's tau, top-k recall, "
+                    "regret: the full-budget error of its first minus the best's), as mean and 95 % interval "
+                    "over replicates. Reads only; exit 2 on a bad curve file or strategy.",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("--curves", metavar="FILE", default=None,
+                   help="a curve file (csv or parquet, the `export --curves` format); default: the experiment's "
+                        "recorded curves in the store")
+    s.add_argument("--strategy", action="append", default=[], metavar="S",
+                   help="NAME[:key=value,...] (repeatable; see below)")
+    s.add_argument("--top", type=int, default=3, metavar="K", help="the k of top-k recall (default 3)")
+    s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    s.set_defaults(func=run)
+
+
+DEFAULT = ("full", "topk", "halving", "halving:confidence=no")
+
+
+def load_curve_sets(args):
+    """The curve sets to replay: --curves FILE, else the configured experiment's recorded curves."""
+    from orchestrator.results.curves import read_curves
+    if args.curves:
+        sets = read_curves(args.curves)
+        groups = sorted({(c.experiment, c.model) for c in sets})
+        if len(groups) > 1:
+            raise StereoError(f"{args.curves}: the file holds the curves of several experiments/models "
+                              f"({', '.join(f'{e}/{m}' for e, m in groups)}); write one per file")
+        return sets, args.curves
+    from orchestrator.cli._locate import locate
+    from orchestrator.cli.export import recorded_curves
+    located = locate(args)
+    curves = recorded_curves(located, "budget simulate")
+    incomplete = [d for d in curves.datasets if curves.iters not in curves.points.get(d, {})]
+    if incomplete:
+        raise StereoError(f"the store has no final point (the full fine-tune) of {', '.join(incomplete)}: a replay "
+                          f"is scored against the full ranking; run `orchestrate rank --budget full` first")
+    return [curves], located.store_display
+
+
+def run(args) -> int:
+    from orchestrator.results.strategies import parse_strategy, simulate
+    if args.top < 1:
+        raise StereoError(f"--top must be >= 1 (got {args.top})")
+    specs = args.strategy or list(DEFAULT)
+    strategies = [(spec, parse_strategy(spec)) for spec in specs]     # bad names and parameters: before reading
+    sets, source = load_curve_sets(args)
+    if not any(c.fractions() for c in sets) and any(s.name != "full" for _, s in strategies):
+        raise StereoError(f"{source}: the curves have no point below the full schedule, so no strategy can stop "
+                          f"early: record them with `evaluation.at` fractions below 1")
+    result = simulate(strategies, sets, top=args.top)
+    result = {"curves": str(source), "experiment": sets[0].experiment, "model": sets[0].model,
+              "iters": sets[0].iters, "batch": sets[0].batch, **result}
+    if args.json:
+        emit_json(result)
+    else:
+        print_simulation(result)
+    return 0
+
+
+def _figure(entry: dict, digits: int = 2, percent: bool = False) -> str:
+    m = entry["mean"]
+    if m is None:
+        return "-"
+    fmt = (lambda v: f"{100 * v:.0f}%") if percent else (lambda v: f"{v:.{digits}f}")
+    text = fmt(m)
+    if entry["interval"]:
+        text += f" [{fmt(entry['interval'][0])}, {fmt(entry['interval'][1])}]"
+    return text
+
+
+def print_simulation(result: dict, stream=None) -> None:
+    stream = stream or sys.stdout
+    print(f"{result['experiment']} / {result['model']}: {len(result['replicates'])} replicate(s), "
+          f"{result['iters']:,} iterations x batch {result['batch']}; fidelity against the full ranking "
+          f"({result['reference']})", file=stream)
+    k = result["top_k"]
+    print(f"{'strategy':<28}{'compute':>9}{'tau':>8}{f'top-{k}':>8}{'regret':>9}  ranking (replicate "
+          f"{result['replicates'][0]})", file=stream)
+    for s in result["strategies"]:
+        first = s["replicates"][0]
+        stopped = {d: n for d, n in first["reached"].items() if n < result["iters"]}
+        order = " > ".join(f"{d}@{stopped[d]}" if d in stopped else d for d in first["ranking"])
+        print(f"{s['strategy']:<28}{_figure(s['compute_fraction'], percent=True):>9}"
+              f"{_figure(s['kendall_tau']):>8}{_figure(s['top_k_recall']):>8}{_figure(s['regret'], 3):>9}  {order}",
+              file=stream)

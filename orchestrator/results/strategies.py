@@ -1,0 +1,340 @@
+"""Budget strategies: small pure rules over learning curves, and the one driver that runs them.
+
+A strategy names the iterations at which it decides (`rungs`) and, at each, which datasets to stop (`stop`,
+given every alive dataset's `Standing` there). `drive` walks the rungs: it asks `observe(iteration, names)` for
+the standings of the datasets still alive, applies the rule, and finally observes the survivors at the full
+schedule. The live `rank --budget halving` (`orchestrator.results.budget.run_halving`) observes by training and
+evaluating the segments; `replay` (what `budget simulate` runs) observes by looking the points up in recorded
+curves (`orchestrator.results.curves.CurveSet`). Both call `drive` with the same strategy object, so what a
+replay says is what a run does.
+
+Strategies:
+- `full`: every fine-tune to the end.
+- `topk` (k, f): every fine-tune to fraction f, then only the k best (by mean error at f) to the end.
+- `halving` (eta, keep, rungs, confidence, level, n_boot, seed): successive halving. At each rung
+  K = max(keep, ceil(alive / eta)); with `confidence` (the default, and what `rank --budget halving` runs) only
+  the datasets whose mean is worse than the K-th best's with paired-bootstrap confidence `level` are stopped
+  (a dataset without per-image values cannot be shown worse and is kept); without it, every dataset below the
+  K-th is stopped. Rungs: the given fractions, else the recorded ones below 1 (`evaluation.at`), else 1/eta², 1/eta.
+Compute is iterations × batch summed over the fine-tunes, against every fine-tune's full schedule. A dataset
+stopped early ranks below every dataset that ran further (`budget_ranking`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from orchestrator.planning.segments import segment_iterations
+from orchestrator.results.curves import CurveSet, Standing
+from orchestrator.results.ranking import Candidate, rank
+from orchestrator.stats import kendall_tau, replicate_means
+from stereo.errors import StereoError
+
+
+# ------------------------------------------------------------------------------------------------ the rules
+
+def keep_count(alive: int, keep: int, eta: float) -> int:
+    """K, the rank a dataset must be confidently worse than to be stopped: max(keep, ceil(alive / eta))."""
+    return max(int(keep), math.ceil(alive / eta))
+
+
+def _scored(standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[Standing]:
+    """The standings with a mean, best first (ties by name)."""
+    return sorted((s for s in standings if s.mean(benchmarks) is not None),
+                  key=lambda s: (s.mean(benchmarks), s.dataset))
+
+
+def halving_step(standings: Sequence[Standing], benchmarks: Sequence[str], *, keep: int = 3, eta: float = 3.0,
+                 n_boot: int = 1000, seed: int = 0, level: float = 0.95) -> list[str]:
+    """The datasets to stop at this rung: those whose mean is worse than the K-th best's with confidence `level`
+    (the paired bootstrap difference's lower bound is above zero). Datasets without per-image metrics on every
+    benchmark cannot be shown worse and are kept."""
+    scored = _scored(standings, benchmarks)
+    k = keep_count(len(scored), keep, eta)
+    if len(scored) <= k:
+        return []
+    total, complete, _ = replicate_means(scored, list(benchmarks), n_boot=n_boot, seed=seed, level=level)
+    ref = k - 1
+    stopped = []
+    for i in range(k, len(scored)):
+        if not (complete[i] and complete[ref]):
+            continue
+        diff = total[i] - total[ref]
+        if np.isfinite(diff).any() and np.nanpercentile(diff, 100 * (1 - level) / 2) > 0:
+            stopped.append(scored[i].dataset)
+    return stopped
+
+
+def halving_fractions(recorded: Sequence[float], eta: float) -> list[float]:
+    """The fractions at which halving decides: the recorded (configured) ones below 1, else 1/eta² and 1/eta."""
+    configured = sorted(f for f in recorded if f < 1)
+    return configured or [eta ** -2, eta ** -1]
+
+
+@dataclass
+class Full:
+    name = "full"
+
+    def fractions(self, recorded: Sequence[float]) -> list[float]:
+        return []
+
+    def keep_at(self, alive: int) -> int:
+        return alive
+
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[str]:
+        return []
+
+
+@dataclass
+class TopK:
+    """Train all to fraction `f` (default: the smallest recorded), finish the `k` best."""
+
+    k: int = 3
+    f: float | None = None
+    name = "topk"
+
+    def fractions(self, recorded: Sequence[float]) -> list[float]:
+        if self.f is not None:
+            return [self.f]
+        below = sorted(x for x in recorded if x < 1)
+        if not below:
+            raise StereoError("topk needs a fraction: give topk:f=F or curves recorded below the full schedule")
+        return below[:1]
+
+    def keep_at(self, alive: int) -> int:
+        return min(alive, self.k)
+
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[str]:
+        return [s.dataset for s in _scored(standings, benchmarks)[self.k:]]
+
+
+@dataclass
+class Halving:
+    """Successive halving (see the module docstring); `confidence` False: the plain rule."""
+
+    eta: float = 3.0
+    keep: int = 3
+    rungs: tuple[float, ...] | None = None
+    confidence: bool = True
+    level: float = 0.95
+    n_boot: int = 1000
+    seed: int = 0
+    name = "halving"
+
+    def fractions(self, recorded: Sequence[float]) -> list[float]:
+        return list(self.rungs) if self.rungs else halving_fractions(recorded, self.eta)
+
+    def keep_at(self, alive: int) -> int:
+        return keep_count(alive, self.keep, self.eta)
+
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[str]:
+        if self.confidence:
+            return halving_step(standings, benchmarks, keep=self.keep, eta=self.eta, n_boot=self.n_boot,
+                                seed=self.seed, level=self.level)
+        scored = _scored(standings, benchmarks)
+        return [s.dataset for s in scored[keep_count(len(scored), self.keep, self.eta):]]
+
+
+STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving}
+_PARAMS = {"full": {}, "topk": {"k": int, "f": float},
+           "halving": {"eta": float, "keep": int, "rungs": "fractions", "confidence": "bool", "level": float,
+                       "n_boot": int, "seed": int}}
+
+
+def parse_strategy(text: str):
+    """A strategy from `NAME[:key=value,...]` (`halving:eta=2,keep=4,confidence=no`, `topk:k=3,f=0.1`,
+    `halving:rungs=0.1/0.33`). Unknown names or parameters and bad values raise StereoError naming them."""
+    name, _, rest = text.strip().partition(":")
+    if name not in STRATEGIES:
+        raise StereoError(f"unknown strategy {name!r} in {text!r} (known: {', '.join(STRATEGIES)})")
+    allowed = _PARAMS[name]
+    kwargs, unknown = {}, []
+    for item in filter(None, (p.strip() for p in rest.split(","))):
+        key, eq, value = item.partition("=")
+        key = key.strip()
+        if key not in allowed:
+            unknown.append(key)
+            continue
+        if not eq:
+            raise StereoError(f"strategy {text!r}: parameter {key!r} needs a value ({key}=...)")
+        kind = allowed[key]
+        try:
+            if kind == "bool":
+                if value.lower() not in ("yes", "no", "true", "false", "1", "0"):
+                    raise ValueError(value)
+                kwargs[key] = value.lower() in ("yes", "true", "1")
+            elif kind == "fractions":
+                kwargs[key] = tuple(sorted(float(v) for v in value.split("/")))
+            else:
+                kwargs[key] = kind(value)
+        except ValueError:
+            raise StereoError(f"strategy {text!r}: {key}={value!r} is not a valid value") from None
+    if unknown:
+        known = ", ".join(allowed) or "none"
+        raise StereoError(f"strategy {text!r}: unknown parameter(s) {', '.join(unknown)} "
+                          f"({name} takes: {known})")
+    strategy = STRATEGIES[name](**kwargs)
+    _check(strategy, text)
+    return strategy
+
+
+def _check(strategy, text: str) -> None:
+    bad = []
+    if isinstance(strategy, Halving):
+        if strategy.eta <= 1:
+            bad.append("eta must be > 1")
+        if strategy.keep < 1:
+            bad.append("keep must be >= 1")
+        if not 0 < strategy.level < 1:
+            bad.append("level must be in (0, 1)")
+        if strategy.rungs and not all(0 < f < 1 for f in strategy.rungs):
+            bad.append("rungs must be fractions in (0, 1)")
+    if isinstance(strategy, TopK):
+        if strategy.k < 1:
+            bad.append("k must be >= 1")
+        if strategy.f is not None and not 0 < strategy.f < 1:
+            bad.append("f must be in (0, 1)")
+    if bad:
+        raise StereoError(f"strategy {text!r}: {'; '.join(bad)}")
+
+
+# ------------------------------------------------------------------------------------------------ the driver
+
+@dataclass
+class Outcome:
+    """What a strategy did: the final standing of each dataset (where it stopped), the rung decisions."""
+
+    strategy: str
+    final: list[Standing]
+    steps: list[dict] = field(default_factory=list)
+
+    @property
+    def reached(self) -> dict[str, int]:
+        return {s.dataset: s.iteration for s in self.final}
+
+
+def drive(strategy, datasets: Sequence[str], iters: int, benchmarks: Sequence[str],
+          observe: Callable[[int, list[str]], list[Standing]], recorded: Sequence[float] = ()) -> Outcome:
+    """Run `strategy` over `datasets` (see the module docstring). A standing with an `error` (its training or
+    evaluation failed) ends that dataset where it is. `recorded`: the fractions evaluated (configured)."""
+    alive = list(datasets)
+    final: dict[str, Standing] = {}
+    steps = []
+    for n in segment_iterations(strategy.fractions(recorded), iters):
+        standings = observe(n, list(alive))
+        broken = {s.dataset for s in standings if s.error}
+        stopped = strategy.stop([s for s in standings if not s.error], benchmarks)
+        for s in standings:
+            if s.error or s.dataset in stopped:
+                final[s.dataset] = s
+        steps.append({"iteration": n, "fraction": n / iters, "alive": list(alive),
+                      "k": strategy.keep_at(len(alive) - len(broken)), "stopped": list(stopped),
+                      "failed": sorted(broken)})
+        alive = [d for d in alive if d not in stopped and d not in broken]
+    if alive:
+        for s in observe(iters, list(alive)):
+            final[s.dataset] = s
+    return Outcome(strategy=strategy.name, final=[final[d] for d in datasets], steps=steps)
+
+
+def budget_ranking(standings: Sequence[Standing], benchmarks: Sequence[str]) -> tuple[list[dict], list[dict]]:
+    """(entries, failures): datasets that ran further first; within one iteration, by mean (ties by name).
+    Each entry carries `fraction_reached` and `iteration`."""
+    entries, failures = [], []
+    for iteration in sorted({s.iteration for s in standings}, reverse=True):
+        group = [s for s in standings if s.iteration == iteration]
+        ranked, failed = rank([Candidate(dataset=s.dataset, label=s.label, node=s.node, metrics=s.metrics,
+                                         error=s.error) for s in group], benchmarks)
+        by_name = {s.dataset: s for s in group}
+        for e in ranked:
+            s = by_name[e["dataset"]]
+            entries.append(dict(e, rank=len(entries) + 1, fraction_reached=s.fraction, iteration=s.iteration))
+        failures += [dict(f, fraction_reached=by_name[f["dataset"]].fraction) for f in failed]
+    return entries, failures
+
+
+def budget_figures(strategy: str, reached: Mapping[str, int], iters: int, batch: int) -> dict:
+    """Compute spent against the full budget: iterations × batch size summed over the fine-tunes."""
+    spent = sum(int(n) for n in reached.values()) * int(batch)
+    full = len(reached) * int(iters) * int(batch)
+    return {"strategy": strategy, "iterations_spent": spent, "iterations_full": full,
+            "fraction": spent / full if full else 1.0}
+
+
+def fidelity(order: Sequence[str], reference: Sequence[str], k: int) -> dict:
+    """How the budget ranking `order` compares with the full ranking `reference` (both best first)."""
+    k = min(k, len(reference))
+    return {"kendall_tau": kendall_tau(order, reference), "top_k": k,
+            "top_k_identical": list(order[:k]) == list(reference[:k]),
+            "top_k_overlap": len(set(order[:k]) & set(reference[:k])), "full_order": list(reference)}
+
+
+# ------------------------------------------------------------------------------------------------ replay
+
+def replay(strategy, curves: CurveSet) -> Outcome:
+    """`strategy` driven on recorded curves: each observation is the recorded point (never trains)."""
+    def observe(n: int, names: list[str]) -> list[Standing]:
+        return [curves.at(d, n) for d in names]
+    return drive(strategy, curves.datasets, curves.iters, curves.benchmarks, observe, curves.fractions())
+
+
+def _interval(values: list[float]) -> dict:
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    if not finite:
+        return {"mean": None, "interval": None, "n": 0}
+    lo, hi = (np.percentile(finite, [2.5, 97.5]).tolist() if len(finite) > 1 else (None, None))
+    return {"mean": float(np.mean(finite)), "interval": None if lo is None else [lo, hi], "n": len(finite)}
+
+
+def reference_means(curve_sets: Sequence[CurveSet], replicate: int) -> tuple[dict[str, float], str]:
+    """The full-budget mean error of each dataset that a replay of `replicate` is scored against: the mean over
+    the other replicates' final points where there are others, else the replicate's own (and which one)."""
+    others = [c for c in curve_sets if c.replicate != replicate] or \
+        [c for c in curve_sets if c.replicate == replicate]
+    kind = "other replicates" if any(c.replicate != replicate for c in curve_sets) else "same replicate"
+    out: dict[str, list[float]] = {}
+    for c in others:
+        for s in c.final():
+            m = s.mean(c.benchmarks)
+            if m is not None:
+                out.setdefault(s.dataset, []).append(m)
+    return {d: float(np.mean(v)) for d, v in out.items()}, kind
+
+
+def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[CurveSet], *, top: int = 3) -> dict:
+    """Replay every strategy on every replicate; per strategy its compute, ranking (per replicate) and fidelity
+    against the full ranking (Kendall's tau, top-`top` recall, regret), as mean and 95 % interval over
+    replicates."""
+    out = []
+    kinds = set()
+    for spec, strategy in strategies:
+        per = []
+        for c in curve_sets:
+            outcome = replay(strategy, c)
+            entries, failures = budget_ranking(outcome.final, c.benchmarks)
+            order = [e["dataset"] for e in entries]
+            ref_means, kind = reference_means(curve_sets, c.replicate)
+            kinds.add(kind)
+            reference = sorted(ref_means, key=lambda d: (ref_means[d], d))
+            k = min(top, len(reference))
+            best = ref_means[reference[0]] if reference else None
+            per.append({"replicate": c.replicate, "ranking": order, "failed": [f["dataset"] for f in failures],
+                        "reached": outcome.reached, "rungs": outcome.steps,
+                        "budget": budget_figures(spec, outcome.reached, c.iters, c.batch),
+                        "kendall_tau": kendall_tau(order, reference),
+                        "top_k_recall": len(set(order[:k]) & set(reference[:k])) / k if k else None,
+                        "regret": (ref_means[order[0]] - best) if order and order[0] in ref_means else None})
+        out.append({"strategy": spec, "name": strategy.name, "params": _params(strategy),
+                    "compute_fraction": _interval([p["budget"]["fraction"] for p in per]),
+                    "kendall_tau": _interval([p["kendall_tau"] for p in per]),
+                    "top_k_recall": _interval([p["top_k_recall"] for p in per]),
+                    "regret": _interval([p["regret"] for p in per]), "replicates": per})
+    return {"top_k": top, "replicates": sorted({c.replicate for c in curve_sets}),
+            "reference": " / ".join(sorted(kinds)), "strategies": out}
+
+
+def _params(strategy) -> dict:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(strategy).items()}

@@ -1,0 +1,152 @@
+"""Budget strategies replayed on a hand-made curve set whose right answers are plain (issue 20.3): each strategy
+stops exactly the datasets it should, its compute is counted exactly, its fidelity matches scipy's tau."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import kendalltau
+
+from orchestrator.cli import main
+from orchestrator.results.curves import COLUMNS, CurveSet, Standing, curves_frame, read_curves
+from orchestrator.results.strategies import Full, Halving, TopK, parse_strategy, replay, simulate
+from stereo.errors import StereoError
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+BENCH = ["kitti", "eth3d"]
+# mean error at iterations 10, 30 and 100 of a 100-iteration schedule; E starts worst and ends best
+MEANS = {"A": (5, 3, 1), "B": (6, 4, 2), "C": (7, 5, 3), "D": (8, 6, 4), "E": (20, 2.5, 0.5), "F": (9, 7, 5)}
+WIGGLE = np.tile([1.0, -1.0], 10)             # 20 images
+
+
+def _curves(noisy_c_at_30: bool = False, replicate: int = 0, shift: dict | None = None) -> CurveSet:
+    """Per-image values are the mean plus a wiggle shared by every dataset (paired differences are exact), but
+    C at 30 with its own ±8 wiggle when `noisy_c_at_30` (a tie with the K-th best under the confidence rule)."""
+    cs = CurveSet(experiment="hand", model="m", replicate=replicate, iters=100, batch=2, benchmarks=BENCH,
+                  metrics={b: "epe" for b in BENCH}, datasets=list(MEANS))
+    for d, means in MEANS.items():
+        for n, m in zip((10, 30, 100), means):
+            m = m + (shift or {}).get(d, 0.0)
+            wiggle = WIGGLE * 8 if (noisy_c_at_30 and d == "C" and n == 30) else WIGGLE
+            cs.points.setdefault(d, {})[n] = Standing(
+                dataset=d, label=d, node=f"{d}@{n}", iteration=n, iters=100, metrics={b: float(m) for b in BENCH},
+                per_image={b: m + wiggle for b in BENCH}, images={b: [f"im{i:02d}" for i in range(20)] for b in BENCH})
+    return cs
+
+
+FULL = ["E", "A", "B", "C", "D", "F"]
+
+
+def _tau(order, reference=FULL):
+    return kendalltau([reference.index(x) for x in order], range(len(order))).statistic
+
+
+def test_full_trains_everything_and_agrees_with_itself():
+    out = replay(Full(), _curves())
+    assert out.reached == {d: 100 for d in MEANS} and out.steps == []
+    (s,) = simulate([("full", Full())], [_curves()])["strategies"]
+    assert s["replicates"][0]["ranking"] == FULL
+    assert s["compute_fraction"]["mean"] == 1.0 and s["kendall_tau"]["mean"] == 1.0
+    assert s["top_k_recall"]["mean"] == 1.0 and s["regret"]["mean"] == 0.0
+
+
+def test_one_shot_top_k_stops_all_but_the_k_best_at_f_and_loses_the_late_bloomer():
+    out = replay(TopK(k=3, f=0.1), _curves())
+    assert [st["stopped"] for st in out.steps] == [["D", "F", "E"]]
+    assert out.reached == {"A": 100, "B": 100, "C": 100, "D": 10, "E": 10, "F": 10}
+    (s,) = simulate([("topk:k=3,f=0.1", TopK(k=3, f=0.1))], [_curves()])["strategies"]
+    rep = s["replicates"][0]
+    assert rep["ranking"] == ["A", "B", "C", "D", "F", "E"]
+    assert rep["budget"] == {"strategy": "topk:k=3,f=0.1", "iterations_spent": (3 * 100 + 3 * 10) * 2,
+                             "iterations_full": 6 * 100 * 2, "fraction": 660 / 1200}
+    assert rep["kendall_tau"] == pytest.approx(_tau(rep["ranking"]))
+    assert rep["top_k_recall"] == pytest.approx(2 / 3)         # {A, B, C} against {E, A, B}
+    assert rep["regret"] == pytest.approx(1.0 - 0.5)             # A's final error minus E's
+
+
+def test_plain_halving_stops_every_dataset_below_k_at_each_rung():
+    h = Halving(eta=2, keep=2, rungs=(0.1, 0.3), confidence=False)
+    out = replay(h, _curves())
+    # rung 10: K = max(2, ceil(6/2)) = 3 -> D, F, E stopped; rung 30: K = max(2, ceil(3/2)) = 2 -> C stopped
+    assert [(st["iteration"], st["k"], st["stopped"]) for st in out.steps] == [(10, 3, ["D", "F", "E"]),
+                                                                             (30, 2, ["C"])]
+    assert out.reached == {"A": 100, "B": 100, "C": 30, "D": 10, "E": 10, "F": 10}
+    (s,) = simulate([("h", h)], [_curves()])["strategies"]
+    assert s["replicates"][0]["ranking"] == ["A", "B", "C", "D", "F", "E"]
+    assert s["compute_fraction"]["mean"] == (100 + 100 + 30 + 3 * 10) * 2 / 1200
+
+
+def test_the_confidence_rule_keeps_a_tie_that_the_plain_rule_stops():
+    h = Halving(eta=2, keep=2, rungs=(0.1, 0.3), confidence=True, n_boot=500)
+    out = replay(h, _curves(noisy_c_at_30=True))
+    # at 30, C is 1 worse than B on average but ±7 per image: within the interval, kept to the end
+    assert [st["stopped"] for st in out.steps] == [["D", "F", "E"], []]
+    assert out.reached == {"A": 100, "B": 100, "C": 100, "D": 10, "E": 10, "F": 10}
+    plain = replay(Halving(eta=2, keep=2, rungs=(0.1, 0.3), confidence=False), _curves(noisy_c_at_30=True))
+    assert plain.reached["C"] == 30
+    # without per-image values nothing can be shown worse: the confidence rule stops nobody
+    bare = _curves()
+    for by_n in bare.points.values():
+        for s in by_n.values():
+            s.per_image, s.images = {}, {}
+    assert replay(h, bare).reached == {d: 100 for d in MEANS}
+
+
+def test_default_rungs_are_the_recorded_fractions():
+    assert _curves().fractions() == [0.1, 0.3]
+    assert Halving().fractions(_curves().fractions()) == [0.1, 0.3]
+    assert Halving(eta=3).fractions([1.0]) == pytest.approx([1 / 9, 1 / 3])
+    assert TopK().fractions([0.3, 0.1, 1.0]) == [0.1]
+
+
+def test_fidelity_is_scored_against_other_replicates_when_there_are_some():
+    # replicate 1 swaps A and B at the end: replicate 0's full ranking is then one swap from the reference
+    sets = [_curves(replicate=0), _curves(replicate=1, shift={"A": 1.5})]
+    result = simulate([("full", Full())], sets)
+    assert result["reference"] == "other replicates"
+    taus = [r["kendall_tau"] for r in result["strategies"][0]["replicates"]]
+    assert taus == pytest.approx([_tau(FULL, ["E", "B", "A", "C", "D", "F"]),
+                                  _tau(["E", "B", "A", "C", "D", "F"], FULL)])
+    assert result["strategies"][0]["kendall_tau"]["n"] == 2
+
+
+@pytest.mark.parametrize("text, match", [
+    ("halving:foo=1,eta=2,bar=3", r"unknown parameter\(s\) foo, bar"),
+    ("topk:k=x", "k='x' is not a valid value"),
+    ("halving:eta=1", "eta must be > 1"),
+    ("hyperband2", "unknown strategy 'hyperband2'"),
+    ("halving:confidence=maybe", "confidence='maybe'"),
+])
+def test_bad_strategies_name_what_is_wrong(text, match):
+    with pytest.raises(StereoError, match=match):
+        parse_strategy(text)
+
+
+def test_parse_strategy_reads_every_parameter():
+    h = parse_strategy("halving:eta=2,keep=4,confidence=no,rungs=0.3/0.1,level=0.9,n_boot=50,seed=7")
+    assert h == Halving(eta=2.0, keep=4, rungs=(0.1, 0.3), confidence=False, level=0.9, n_boot=50, seed=7)
+    assert parse_strategy("topk:k=2,f=0.25") == TopK(k=2, f=0.25) and parse_strategy("full") == Full()
+
+
+def test_budget_simulate_on_a_file_prints_json_and_refuses_bad_input(tmp_path, capsys):
+    path = tmp_path / "hand.csv"
+    curves_frame([_curves()], per_image=True).to_csv(path, index=False)
+    (back,) = read_curves(path)
+    assert back.at("C", 30).per_image["eth3d"].tolist() == (5 + WIGGLE).tolist()
+    capsys.readouterr()
+    assert main(["budget", "simulate", "--curves", str(path), "--strategy", "topk:k=3,f=0.1",
+                 "--strategy", "halving:eta=2,keep=2,confidence=no", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert [s["compute_fraction"]["mean"] for s in result["strategies"]] == [660 / 1200, 520 / 1200]
+    assert result["strategies"][1]["replicates"][0]["ranking"] == ["A", "B", "C", "D", "F", "E"]
+    assert main(["budget", "simulate", "--curves", str(path), "--strategy", "halving:kep=2"]) == 2
+    assert "unknown parameter(s) kep" in capsys.readouterr().err
+    frame = curves_frame([_curves()])
+    frame.loc[3, "value"] = np.nan
+    frame[COLUMNS].to_csv(path, index=False)
+    assert main(["budget", "simulate", "--curves", str(path)]) == 2
+    assert "line 5: column 'value'" in capsys.readouterr().err
