@@ -12,7 +12,8 @@ from scipy.stats import kendalltau
 
 from orchestrator.cli import main
 from orchestrator.results.curves import COLUMNS, CurveSet, Standing, curves_frame, read_curves
-from orchestrator.results.strategies import Full, Halving, TopK, parse_strategy, replay, simulate
+from orchestrator.results.strategies import (Extrapolate, Full, Halving, TopK, parse_strategy, power_law_final,
+                                            replay, simulate)
 from stereo.errors import StereoError
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -94,6 +95,27 @@ def test_the_confidence_rule_keeps_a_tie_that_the_plain_rule_stops():
         for s in by_n.values():
             s.per_image, s.images = {}, {}
     assert replay(h, bare).reached == {d: 100 for d in MEANS}
+
+
+def test_power_law_extrapolation_recovers_known_curves():
+    assert power_law_final([(10, 5.0)], 100) == 5.0                       # one point predicts itself
+    assert power_law_final([(10, 5.0), (30, 3.0)], 100) == pytest.approx(2.0 + 30 / 100)   # y = 2 + 30/n
+    curve = [(n, 1 + 4 * n ** -0.5) for n in (4, 16, 64)]                 # c = 0.5 lies on the grid
+    assert power_law_final(curve, 256) == pytest.approx(1.25)
+    assert power_law_final([(10, 20.0), (30, 2.5)], 100) == 0.0           # falls below 0: clamped
+
+
+def test_extrapolation_keeps_the_late_bloomer_that_halving_drops():
+    x = Extrapolate(eta=2, keep=2, rungs=(0.1, 0.3))
+    out = replay(x, _curves())
+    # rung 10: one point each, no decision; rung 30: predicted finals (y = a + b/n through both points)
+    # A 2.3, B 3.3, C 4.3, D 5.3, E 0 (clamped), F 6.3; K = max(2, ceil(6/2)) = 3 -> C, D, F stopped
+    assert [(st["iteration"], st["stopped"]) for st in out.steps] == [(10, []), (30, ["C", "D", "F"])]
+    assert out.reached == {"A": 100, "B": 100, "C": 30, "D": 30, "E": 100, "F": 30}
+    (s,) = simulate([("x", x)], [_curves()])["strategies"]
+    rep = s["replicates"][0]
+    assert rep["ranking"] == FULL and rep["kendall_tau"] == 1.0 and rep["regret"] == 0.0
+    assert rep["budget"]["fraction"] == (3 * 100 + 3 * 30) * 2 / 1200
 
 
 def test_default_rungs_are_the_recorded_fractions():

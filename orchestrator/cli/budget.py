@@ -9,13 +9,15 @@ from orchestrator.cli.common import emit_json
 from stereo.errors import StereoError
 
 EPILOG = """\
-Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no):
+Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no, extrapolate):
   full                          every fine-tune to the end
   topk:k=3,f=0.1                all to fraction f (default: the smallest recorded), then the k best to the end
   halving:eta=3,keep=3          successive halving as `rank --budget halving` runs it (confidence=yes: stop only
                                 datasets confidently worse than the K-th best; level=0.95, n_boot=1000, seed=0)
   halving:confidence=no         plain successive halving: stop every dataset below the K-th
   halving:rungs=0.25/0.5        decide at these fractions (default: the recorded ones below 1, else 1/eta^2, 1/eta)
+  extrapolate:eta=3,keep=3      as plain halving, ranking by the final error a power law fitted to the points seen
+                                so far predicts (min_points=2: no decision before two points)
 
 Curves: the experiment's own (the store of --config / --results), or --curves FILE in the format of
 `orchestrate export --curves [--per-image]` (per-image lines let the confidence rule resample images).
@@ -47,7 +49,7 @@ def register(subparsers) -> None:
     s.set_defaults(func=run)
 
 
-DEFAULT = ("full", "topk", "halving", "halving:confidence=no")
+DEFAULT = ("full", "topk", "halving", "halving:confidence=no", "extrapolate")
 
 
 def load_curve_sets(args):

@@ -1,7 +1,7 @@
 """Budget strategies: small pure rules over learning curves, and the one driver that runs them.
 
-A strategy names the iterations at which it decides (`rungs`) and, at each, which datasets to stop (`stop`,
-given every alive dataset's `Standing` there). `drive` walks the rungs: it asks `observe(iteration, names)` for
+A strategy names the fractions at which it decides (`fractions`) and, at each, which datasets to stop (`stop`,
+given every alive dataset's `Standing` there and the earlier standings of each, `history`). `drive` walks the rungs: it asks `observe(iteration, names)` for
 the standings of the datasets still alive, applies the rule, and finally observes the survivors at the full
 schedule. The live `rank --budget halving` (`orchestrator.results.budget.run_halving`) observes by training and
 evaluating the segments; `replay` (what `budget simulate` runs) observes by looking the points up in recorded
@@ -16,6 +16,9 @@ Strategies:
   the datasets whose mean is worse than the K-th best's with paired-bootstrap confidence `level` are stopped
   (a dataset without per-image values cannot be shown worse and is kept); without it, every dataset below the
   K-th is stopped. Rungs: the given fractions, else the recorded ones below 1 (`evaluation.at`), else 1/eta², 1/eta.
+- `extrapolate` (eta, keep, rungs, min_points): as plain halving, but ranking the alive datasets by their final
+  error predicted from the points seen so far (a power law per dataset, `power_law_final`), which can keep a
+  slow starter that halving drops; no decision until every alive dataset has `min_points` points.
 Compute is iterations × batch summed over the fine-tunes, against every fine-tune's full schedule. A dataset
 stopped early ranks below every dataset that ran further (`budget_ranking`).
 """
@@ -84,7 +87,7 @@ class Full:
     def keep_at(self, alive: int) -> int:
         return alive
 
-    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[str]:
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str], history=None) -> list[str]:
         return []
 
 
@@ -107,7 +110,7 @@ class TopK:
     def keep_at(self, alive: int) -> int:
         return min(alive, self.k)
 
-    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[str]:
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str], history=None) -> list[str]:
         return [s.dataset for s in _scored(standings, benchmarks)[self.k:]]
 
 
@@ -130,7 +133,7 @@ class Halving:
     def keep_at(self, alive: int) -> int:
         return keep_count(alive, self.keep, self.eta)
 
-    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str]) -> list[str]:
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str], history=None) -> list[str]:
         if self.confidence:
             return halving_step(standings, benchmarks, keep=self.keep, eta=self.eta, n_boot=self.n_boot,
                                 seed=self.seed, level=self.level)
@@ -138,10 +141,68 @@ class Halving:
         return [s.dataset for s in scored[keep_count(len(scored), self.keep, self.eta):]]
 
 
-STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving}
+def power_law_final(points: Sequence[tuple[int, float]], iters: int) -> float:
+    """The error predicted at `iters` from (iteration, error) points by a power law y = a + b·n^(-c), clamped at
+    0: one point predicts itself; two fix c = 1 (a and b exact); three or more fit c on a grid of 0.05..3 by
+    least squares (a and b linear for each c)."""
+    pts = sorted((float(n), float(y)) for n, y in points)
+    if len(pts) == 1:
+        return pts[0][1]
+    n = np.array([p[0] for p in pts])
+    y = np.array([p[1] for p in pts])
+    best = None
+    for c in ([1.0] if len(pts) == 2 else np.arange(0.05, 3.0001, 0.05)):
+        design = np.stack([np.ones_like(n), n ** -c], axis=1)
+        coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+        sse = float(np.sum((design @ coef - y) ** 2))
+        if best is None or sse < best[0] - 1e-12:
+            best = (sse, c, coef)
+    _, c, (a, b) = best
+    return max(0.0, float(a + b * float(iters) ** -c))
+
+
+@dataclass
+class Extrapolate:
+    """Curve extrapolation (Domhan et al.'s idea, our own small form): at each rung, predict every alive
+    dataset's final mean error from the points it has been evaluated at so far (`power_law_final`) and stop
+    those ranked below K = max(keep, ceil(alive / eta)) by the prediction. No decision before every alive
+    dataset has `min_points` points (one point says nothing about the slope)."""
+
+    eta: float = 3.0
+    keep: int = 3
+    rungs: tuple[float, ...] | None = None
+    min_points: int = 2
+    name = "extrapolate"
+
+    def fractions(self, recorded: Sequence[float]) -> list[float]:
+        return list(self.rungs) if self.rungs else halving_fractions(recorded, self.eta)
+
+    def keep_at(self, alive: int) -> int:
+        return keep_count(alive, self.keep, self.eta)
+
+    def predictions(self, standings: Sequence[Standing], benchmarks: Sequence[str], history) -> dict[str, float]:
+        out = {}
+        for s in standings:
+            seen = [h for h in (history or {}).get(s.dataset, []) if h.iteration < s.iteration] + [s]
+            points = [(h.iteration, h.mean(benchmarks)) for h in seen if h.mean(benchmarks) is not None]
+            if len(points) >= self.min_points:
+                out[s.dataset] = power_law_final(points, s.iters)
+        return out
+
+    def stop(self, standings: Sequence[Standing], benchmarks: Sequence[str], history=None) -> list[str]:
+        scored = [s for s in standings if s.mean(benchmarks) is not None]
+        predicted = self.predictions(scored, benchmarks, history)
+        if len(predicted) < len(scored):
+            return []
+        order = sorted(predicted, key=lambda d: (predicted[d], d))
+        return order[keep_count(len(order), self.keep, self.eta):]
+
+
+STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving, "extrapolate": Extrapolate}
 _PARAMS = {"full": {}, "topk": {"k": int, "f": float},
            "halving": {"eta": float, "keep": int, "rungs": "fractions", "confidence": "bool", "level": float,
-                       "n_boot": int, "seed": int}}
+                       "n_boot": int, "seed": int},
+           "extrapolate": {"eta": float, "keep": int, "rungs": "fractions", "min_points": int}}
 
 
 def parse_strategy(text: str):
@@ -183,6 +244,15 @@ def parse_strategy(text: str):
 
 def _check(strategy, text: str) -> None:
     bad = []
+    if isinstance(strategy, Extrapolate):
+        if strategy.eta <= 1:
+            bad.append("eta must be > 1")
+        if strategy.keep < 1:
+            bad.append("keep must be >= 1")
+        if strategy.min_points < 1:
+            bad.append("min_points must be >= 1")
+        if strategy.rungs and not all(0 < f < 1 for f in strategy.rungs):
+            bad.append("rungs must be fractions in (0, 1)")
     if isinstance(strategy, Halving):
         if strategy.eta <= 1:
             bad.append("eta must be > 1")
@@ -222,11 +292,14 @@ def drive(strategy, datasets: Sequence[str], iters: int, benchmarks: Sequence[st
     evaluation failed) ends that dataset where it is. `recorded`: the fractions evaluated (configured)."""
     alive = list(datasets)
     final: dict[str, Standing] = {}
+    history: dict[str, list[Standing]] = {}
     steps = []
     for n in segment_iterations(strategy.fractions(recorded), iters):
         standings = observe(n, list(alive))
         broken = {s.dataset for s in standings if s.error}
-        stopped = strategy.stop([s for s in standings if not s.error], benchmarks)
+        stopped = strategy.stop([s for s in standings if not s.error], benchmarks, history)
+        for s in standings:
+            history.setdefault(s.dataset, []).append(s)
         for s in standings:
             if s.error or s.dataset in stopped:
                 final[s.dataset] = s
