@@ -12,7 +12,7 @@ from scipy.stats import kendalltau
 
 from orchestrator.cli import main
 from orchestrator.results.curves import COLUMNS, CurveSet, Standing, curves_frame, read_curves
-from orchestrator.results.strategies import (Extrapolate, Full, Halving, TopK, parse_strategy, power_law_final,
+from orchestrator.results.strategies import (Extrapolate, Full, Halving, Hyperband, TopK, parse_strategy, power_law_final,
                                             replay, simulate)
 from stereo.errors import StereoError
 
@@ -118,6 +118,18 @@ def test_extrapolation_keeps_the_late_bloomer_that_halving_drops():
     assert rep["budget"]["fraction"] == (3 * 100 + 3 * 30) * 2 / 1200
 
 
+def test_hyperband_brackets_hedge_against_the_first_rung():
+    hb = Hyperband(eta=2, keep=2, rungs=(0.1, 0.3))
+    out = replay(hb, _curves())
+    # bracket 0 is plain halving from rung 10 (A, B to the end; C at 30; D, E, F at 10); bracket 1 starts at 30:
+    # K = 3 of 6 -> E, A, B to the end, C, D, F stopped at 30. Each dataset ends at its furthest point.
+    assert [(st["bracket"], st["iteration"], st["stopped"]) for st in out.steps] == \
+        [(0, 10, ["D", "F", "E"]), (0, 30, ["C"]), (1, 30, ["C", "D", "F"])]
+    assert out.reached == {"A": 100, "B": 100, "C": 30, "D": 30, "E": 100, "F": 30}
+    (s,) = simulate([("hb", hb)], [_curves()])["strategies"]
+    assert s["replicates"][0]["ranking"] == FULL and s["compute_fraction"]["mean"] == (3 * 100 + 3 * 30) * 2 / 1200
+
+
 def test_default_rungs_are_the_recorded_fractions():
     assert _curves().fractions() == [0.1, 0.3]
     assert Halving().fractions(_curves().fractions()) == [0.1, 0.3]
@@ -152,6 +164,8 @@ def test_parse_strategy_reads_every_parameter():
     h = parse_strategy("halving:eta=2,keep=4,confidence=no,rungs=0.3/0.1,level=0.9,n_boot=50,seed=7")
     assert h == Halving(eta=2.0, keep=4, rungs=(0.1, 0.3), confidence=False, level=0.9, n_boot=50, seed=7)
     assert parse_strategy("topk:k=2,f=0.25") == TopK(k=2, f=0.25) and parse_strategy("full") == Full()
+    assert parse_strategy("hyperband:eta=2,confidence=yes") == Hyperband(eta=2.0, confidence=True)
+    assert parse_strategy("extrapolate:min_points=3,keep=2") == Extrapolate(min_points=3, keep=2)
 
 
 def test_budget_simulate_on_a_file_prints_json_and_refuses_bad_input(tmp_path, capsys):

@@ -9,7 +9,7 @@ from orchestrator.cli.common import emit_json
 from stereo.errors import StereoError
 
 EPILOG = """\
-Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no, extrapolate):
+Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no, extrapolate, hyperband):
   full                          every fine-tune to the end
   topk:k=3,f=0.1                all to fraction f (default: the smallest recorded), then the k best to the end
   halving:eta=3,keep=3          successive halving as `rank --budget halving` runs it (confidence=yes: stop only
@@ -18,6 +18,8 @@ Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=
   halving:rungs=0.25/0.5        decide at these fractions (default: the recorded ones below 1, else 1/eta^2, 1/eta)
   extrapolate:eta=3,keep=3      as plain halving, ranking by the final error a power law fitted to the points seen
                                 so far predicts (min_points=2: no decision before two points)
+  hyperband:eta=3,keep=3        a plain halving bracket starting at each rung (confidence=yes for the rule);
+                                each dataset ends at the furthest point a bracket took it to
 
 Curves: the experiment's own (the store of --config / --results), or --curves FILE in the format of
 `orchestrate export --curves [--per-image]` (per-image lines let the confidence rule resample images).
@@ -49,7 +51,7 @@ def register(subparsers) -> None:
     s.set_defaults(func=run)
 
 
-DEFAULT = ("full", "topk", "halving", "halving:confidence=no", "extrapolate")
+DEFAULT = ("full", "topk", "halving", "halving:confidence=no", "extrapolate", "hyperband")
 
 
 def load_curve_sets(args):

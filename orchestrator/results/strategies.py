@@ -19,6 +19,8 @@ Strategies:
 - `extrapolate` (eta, keep, rungs, min_points): as plain halving, but ranking the alive datasets by their final
   error predicted from the points seen so far (a power law per dataset, `power_law_final`), which can keep a
   slow starter that halving drops; no decision until every alive dataset has `min_points` points.
+- `hyperband` (eta, keep, rungs, confidence=no, ...): a halving bracket starting at each rung; each dataset ends at
+  the furthest point any bracket took it to (replay only for now: the live run drives one bracket after another).
 Compute is iterations × batch summed over the fine-tunes, against every fine-tune's full schedule. A dataset
 stopped early ranks below every dataset that ran further (`budget_ranking`).
 """
@@ -198,11 +200,35 @@ class Extrapolate:
         return order[keep_count(len(order), self.keep, self.eta):]
 
 
-STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving, "extrapolate": Extrapolate}
+@dataclass
+class Hyperband:
+    """Hyperband's hedge over how early the order settles, for a fixed set of candidates: one successive-halving
+    bracket starting at each rung (bracket b skips the first b rungs; the bracket that would train everything
+    fully is left out, it is `full`). Every bracket ranks every dataset; a dataset ends at the furthest point any
+    bracket trained it to (segments are shared by key, so compute is each dataset's furthest iteration)."""
+
+    eta: float = 3.0
+    keep: int = 3
+    rungs: tuple[float, ...] | None = None
+    confidence: bool = False
+    level: float = 0.95
+    n_boot: int = 1000
+    seed: int = 0
+    name = "hyperband"
+
+    def brackets(self, recorded: Sequence[float]) -> list[Halving]:
+        fractions = list(self.rungs) if self.rungs else halving_fractions(recorded, self.eta)
+        return [Halving(eta=self.eta, keep=self.keep, rungs=tuple(fractions[b:]), confidence=self.confidence,
+                        level=self.level, n_boot=self.n_boot, seed=self.seed) for b in range(len(fractions))]
+
+
+STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving, "extrapolate": Extrapolate, "hyperband": Hyperband}
 _PARAMS = {"full": {}, "topk": {"k": int, "f": float},
            "halving": {"eta": float, "keep": int, "rungs": "fractions", "confidence": "bool", "level": float,
                        "n_boot": int, "seed": int},
-           "extrapolate": {"eta": float, "keep": int, "rungs": "fractions", "min_points": int}}
+           "extrapolate": {"eta": float, "keep": int, "rungs": "fractions", "min_points": int},
+           "hyperband": {"eta": float, "keep": int, "rungs": "fractions", "confidence": "bool", "level": float,
+                         "n_boot": int, "seed": int}}
 
 
 def parse_strategy(text: str):
@@ -253,7 +279,7 @@ def _check(strategy, text: str) -> None:
             bad.append("min_points must be >= 1")
         if strategy.rungs and not all(0 < f < 1 for f in strategy.rungs):
             bad.append("rungs must be fractions in (0, 1)")
-    if isinstance(strategy, Halving):
+    if isinstance(strategy, (Halving, Hyperband)):
         if strategy.eta <= 1:
             bad.append("eta must be > 1")
         if strategy.keep < 1:
@@ -289,7 +315,14 @@ class Outcome:
 def drive(strategy, datasets: Sequence[str], iters: int, benchmarks: Sequence[str],
           observe: Callable[[int, list[str]], list[Standing]], recorded: Sequence[float] = ()) -> Outcome:
     """Run `strategy` over `datasets` (see the module docstring). A standing with an `error` (its training or
-    evaluation failed) ends that dataset where it is. `recorded`: the fractions evaluated (configured)."""
+    evaluation failed) ends that dataset where it is. `recorded`: the fractions evaluated (configured). A strategy
+    with `brackets` (Hyperband) is driven bracket by bracket; each dataset ends at its furthest point."""
+    if hasattr(strategy, "brackets"):
+        outcomes = [drive(b, datasets, iters, benchmarks, observe, recorded) for b in strategy.brackets(recorded)]
+        furthest = {d: max((o.final[i] for o in outcomes), key=lambda s: s.iteration)
+                    for i, d in enumerate(datasets)}
+        steps = [dict(step, bracket=b) for b, o in enumerate(outcomes) for step in o.steps]
+        return Outcome(strategy=strategy.name, final=[furthest[d] for d in datasets], steps=steps)
     alive = list(datasets)
     final: dict[str, Standing] = {}
     history: dict[str, list[Standing]] = {}
