@@ -141,3 +141,19 @@ def test_models_bench_stores_what_it_measured(tmp_path, capsys):
     assert (row.model, row.batch, row.crop, row.precision, row.device) == ("corr2d-s", 1, (32, 64), "fp32", "cpu")
     assert row.train_step_s == measured["train_step_s"] and row.device_name == measured["device_name"]
     assert main(["--results", str(tmp_path), "models", "bench", "corr2d-s", "--crop", "32"]) == 2
+
+
+def test_a_dry_run_does_not_upgrade_an_older_store(tmp_path, capsys):
+    cfg = tiny_experiment(tmp_path, train=("alpha",), benchmarks=(("bench1", "eth3d"),))
+    db = tmp_path / "results" / "experiments.db"
+    db.parent.mkdir()
+    Store(f"sqlite:///{db}").close()
+    with sqlite3.connect(db) as con:          # as a store written before revision 0005
+        con.execute("DROP TABLE step_timings")
+        con.execute("UPDATE alembic_version SET version_num = '0004'")
+    con.close()
+    before = fingerprint(db)
+    out = dry(capsys, "--config", str(cfg), "rank")
+    assert any("older than this program's" in n for n in out["notes"])
+    assert out["store_exists"] and not out["store_read"]
+    assert out["kinds"]["pretrain"]["to_run"] == 1 and fingerprint(db) == before

@@ -14,13 +14,31 @@ def add_dry_run_argument(parser) -> None:
                              "started, stored or written; missing dataset roots are listed, not refused")
 
 
-def open_existing(config):
-    """The configuration's store for reading, or None when it does not exist yet (nothing is created)."""
+def open_existing(config) -> tuple[object | None, str | None]:
+    """(the configuration's store for reading, None) — or (None, why) when it does not exist yet or its schema is
+    at an older revision: opening would upgrade it, and a dry run writes nothing (any other command upgrades)."""
+    from sqlalchemy import create_engine, inspect, text
+    from sqlalchemy.exc import SQLAlchemyError
     from orchestrator.store import Store
+    from orchestrator.store.versions import head
     url = config.store
     if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).exists():
-        return None
-    return Store(url, create=False, retry_seconds=config.store_retry_seconds)
+        return None, None
+    try:
+        engine = create_engine(url)
+        try:
+            with engine.connect() as conn:
+                revision = (conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+                            if "alembic_version" in inspect(conn).get_table_names() else None)
+        finally:
+            engine.dispose()
+    except SQLAlchemyError:
+        revision = head()        # let Store say what is wrong with it, as the command itself would
+    if revision != head():
+        return None, (f"the store's schema is at revision {revision or 'from before Alembic'}, older than this "
+                      f"program's {head()}: a dry run does not upgrade it, so nothing is counted as reused (any "
+                      f"other command upgrades it in place, keeping every row)")
+    return Store(url, create=False, retry_seconds=config.store_retry_seconds), None
 
 
 def rank_plan(config, args):
@@ -69,14 +87,16 @@ def run(args, config, command: str, *, up_to: int | None = None, notes=()) -> in
     """Plan, compare with the store, print (or --json) and return 0. Errors of the configuration raise as the
     command itself would (exit 2)."""
     from orchestrator.results.dryrun import print_summary, summary
-    store = open_existing(config)
+    store, why = open_existing(config)
+    notes = [*notes, why] if why else list(notes)
     try:
         if command == "rank":
             plan, extra = rank_plan(config, args)[1], []
         else:
             plan, extra = mix_plan(config, args, store, up_to)
         out = summary(config, command, plan, store, retry_failed=getattr(args, "retry_failed", False),
-                      rerun=getattr(args, "rerun", None) or (), notes=[*notes, *extra])
+                      rerun=getattr(args, "rerun", None) or (), notes=[*notes, *extra],
+                      store_exists=store is not None or why is not None)
     finally:
         if store is not None:
             store.close()

@@ -253,8 +253,10 @@ def makespan(plan: Plan, run: set, seconds: dict[str, float], resources: dict) -
 
 
 # ------------------------------------------------------------------------------------------------ the summary
-def summary(config, command: str, plan: Plan, store, *, retry_failed=False, rerun=(), notes=()) -> dict:
-    """The dry run's outcome as plain data (what `--json` prints)."""
+def summary(config, command: str, plan: Plan, store, *, retry_failed=False, rerun=(), notes=(),
+            store_exists: bool | None = None) -> dict:
+    """The dry run's outcome as plain data (what `--json` prints). `store_exists`: a store that is there but was
+    not read (default: whether `store` is given)."""
     states = node_states(store, plan)
     run, kept_failed = to_run(plan, states, retry_failed=retry_failed, rerun=rerun)
     kinds = {}
@@ -280,7 +282,8 @@ def summary(config, command: str, plan: Plan, store, *, retry_failed=False, reru
     return {
         "dry_run": True, "command": command, "experiment": config.name,
         "config": str(config.path) if config.path else None, "store": config.store_display,
-        "store_exists": store is not None, "missing_roots": missing_roots(config), "kinds": kinds,
+        "store_exists": store is not None if store_exists is None else store_exists, "store_read": store is not None,
+        "missing_roots": missing_roots(config), "kinds": kinds,
         "training": {"nodes": len(training), "iterations": sum(t["iterations"] for t in training),
                      "iterations_x_batch": sum(t["iterations"] * t["batch"] for t in training), "runs": training},
         "evaluations": {"to_run": sum(1 for k in run if plan.nodes[k].kind == "evaluate"),
@@ -308,7 +311,8 @@ def print_summary(out: dict, stream=None) -> None:
     p = lambda text="": print(text, file=stream)   # noqa: E731
     p(f"dry run of `{out['command']}` for experiment {out['experiment']!r} ({out['config']}): nothing is started, "
       f"stored or written")
-    p(f"store {out['store']}" + ("" if out["store_exists"] else " (does not exist yet: nothing is reused)"))
+    p(f"store {out['store']}" + ("" if out["store_read"] else " (not read: see the note below)" if out["store_exists"]
+                                 else " (does not exist yet: nothing is reused)"))
     if out["missing_roots"]:
         p(f"missing dataset roots ({len(out['missing_roots'])}; planned anyway, the run itself refuses until they "
           f"exist):")
