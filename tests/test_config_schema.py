@@ -125,8 +125,13 @@ def refused_by_validator(capsys, tmp_path: Path, data: dict) -> str:
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     capsys.readouterr()
     code = main(["--config", str(path), "config", "check"])
-    err = capsys.readouterr().err
-    assert code == 2 and err.startswith("orchestrate: error: "), err
+    lines = capsys.readouterr().err.splitlines()
+    # a configuration that parses is named on the first line (which file the command uses); the refusal follows
+    if lines and lines[0].startswith("configuration: "):
+        lines = lines[1:]
+    err = "\n".join(lines)
+    assert code == 2, err
+    assert err.startswith("orchestrate: error: "), err
     return err
 
 
