@@ -266,3 +266,44 @@ def test_a_full_run_replans_each_fine_tunes_own_pauses_and_no_others(tmp_path):
     assert {s.key for s in segments_of(plan, alpha.key)} == {segment_key(alpha.key, 1), segment_key(alpha.key, 2)}
     assert singles["alpha"].key == alpha.key                             # pauses never change a key
 
+
+
+@pytest.mark.slow
+def test_a_budgeted_ranking_never_passes_for_the_full_one(tmp_path, capsys):
+    """After a full `rank`, `rank --budget halving` stores its ranking with its strategy and the fraction each
+    dataset reached; mix, export and report keep using the full ranking (and say so); `mix --ranking budget`
+    uses the budgeted one; with only a budgeted ranking stored, it is the one used (named as such)."""
+    import yaml
+    cfg = tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, extra={"evaluation": {"at": [0.5, 1.0]}})
+    data = yaml.safe_load(cfg.read_text())
+    for b in data["benchmarks"]:
+        b["metric"] = "epe"
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    base = ["--config", str(cfg)]
+    full = _run_json([*base, "rank", "--quiet", "--json"], capsys)
+    halved = _run_json([*base, "rank", "--budget", "halving", "--keep", "1", "--eta", "100", "--quiet", "--json"],
+                       capsys)
+    assert full["basis"]["strategy"] == "full" and set(full["basis"]["fractions"].values()) == {1.0}
+    assert halved["basis"]["strategy"] == "halving" and sorted(halved["basis"]["fractions"].values()) == [0.5, 1.0]
+    assert halved["ranking_id"] != full["ranking_id"]
+    mixed = _run_json([*base, "mix", "--up-to", "1", "--no-run", "--quiet", "--json"], capsys)
+    assert (mixed["ranking_id"], mixed["ranking_strategy"]) == (full["ranking_id"], "full")
+    assert main([*base, "export", "--format", "json"]) == 0
+    exported = json.loads(capsys.readouterr().out)
+    assert exported["ranking"]["id"] == full["ranking_id"] and exported["ranking"]["strategy"] == "full"
+    ranks = {r["node"]: r["rank"] for r in exported["rows"] if r["kind"] == "single"}
+    assert ranks == {e["node"]: e["rank"] for e in full["entries"]}       # every single run has its full rank
+    out = tmp_path / "report"
+    assert main([*base, "report", "--format", "markdown", "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    assert f"#{full['ranking_id']} (measured, full ranking" in text
+    budget = _run_json([*base, "mix", "--up-to", "1", "--no-run", "--ranking", "budget", "--quiet", "--json"], capsys)
+    assert (budget["ranking_id"], budget["ranking_strategy"]) == (halved["ranking_id"], "halving")
+    # another store holding only a budgeted ranking: it is used where no full one exists, and named
+    other = ["--config", str(cfg), "--results", str(tmp_path / "only-budget")]
+    alone = _run_json([*other, "rank", "--budget", "halving", "--keep", "1", "--eta", "100", "--quiet", "--json"],
+                      capsys)
+    assert main([*other, "mix", "--up-to", "1", "--no-run", "--ranking", "full", "--quiet"]) == 2
+    assert "no full ranking of the current fine-tunes is stored" in capsys.readouterr().err
+    used = _run_json([*other, "mix", "--up-to", "1", "--no-run", "--quiet", "--json"], capsys)
+    assert (used["ranking_id"], used["ranking_strategy"]) == (alone["ranking_id"], "halving")

@@ -170,8 +170,9 @@ def test_nothing_here_names_what_it_looked_for_and_the_command_that_makes_it(tmp
 
 
 def test_global_options_after_the_command_mean_the_same(demo_folder, capsys):
-    before = _run(capsys, "--results", str(demo_folder / "results"), "status", "--json")
-    after = _run(capsys, "status", "--json", "--results", str(demo_folder / "results"))
+    # (--all: the hand-made nodes are not of the configuration's plan, which `status` shows by default)
+    before = _run(capsys, "--results", str(demo_folder / "results"), "status", "--all", "--json")
+    after = _run(capsys, "status", "--all", "--json", "--results", str(demo_folder / "results"))
     assert before[0] == after[0] == 0
     def states(out):
         return [(n["name"], n["state"]) for n in json.loads(out)["nodes"]]   # (a running node's time moves on)
@@ -197,8 +198,13 @@ def test_config_show_lists_the_keys_rank_plans_and_check_validates(demo_folder, 
 
 
 def test_status_summary_natural_order_and_filters(demo_folder, capsys):
+    """(--all: the store's hand-made nodes are not of the configuration's plan, which `status` shows by default:
+    there, none of them is shown and they are counted as another run's.)"""
     results = str(demo_folder / "results")
     code, out, _ = _run(capsys, "--results", results, "status", "--json")
+    assert json.loads(out)["nodes"] == [] and json.loads(out)["other_nodes"] == 1 + MIXES + 2
+    status = lambda *a: _run(capsys, "--results", results, "status", "--all", *a)  # noqa: E731
+    code, out, _ = status("--json")
     table = json.loads(out)
     names = [n["name"] for n in table["nodes"]]
     assert names == (["pretrain:SF"] + [f"mix:{k}" for k in range(1, MIXES + 1)]
@@ -209,11 +215,11 @@ def test_status_summary_natural_order_and_filters(demo_folder, capsys):
     # measured mix speed: 20 iterations in 10 s = 2 it/s; 8 pending + 1 running (no log yet) mixes of 20 it
     assert summary["mix"]["eta_s"] == pytest.approx(9 * 20 / 2)
     assert summary["evaluate"]["eta_s"] is None                      # no evaluation measured yet
-    code, out, _ = _run(capsys, "--results", results, "status", "--json", "--kind", "mix", "--state", "pending")
+    code, out, _ = status("--json", "--kind", "mix", "--state", "pending")
     assert [n["name"] for n in json.loads(out)["nodes"]] == [f"mix:{k}" for k in (3, 4, 5, 6, 7, 8, 9, 11)]
-    code, out, _ = _run(capsys, "--results", results, "status", "--failed", "--json")
+    code, out, _ = status("--failed", "--json")
     assert [n["name"] for n in json.loads(out)["nodes"]] == ["mix:2"]
-    code, out, _ = _run(capsys, "--results", results, "status")
+    code, out, _ = status()
     assert code == 0 and max(map(len, out.splitlines())) <= 100
     assert out.index("mix:2 ") < out.index("mix:10 ") and "boom" in out
 

@@ -149,3 +149,41 @@ def test_a_ranking_with_failed_datasets_is_reported_and_mix_exits_1(tmp_path, ca
     assert "orchestrate export: warning: cannot plan the configuration here" in captured.err
     rows = json.loads(captured.out)["rows"]
     assert [r["node"] for r in rows if r["kind"] == "mix"] == [mixed["mixes"][0]["node"]]
+
+
+def test_config_show_status_and_logs_show_the_current_plan_and_a_copied_folder_reads_its_own_runs(tmp_path, capsys):
+    """After runs of two configurations in one store, `config show`, `status` and `logs NODE` of the first show
+    its plan: the nodes `rank` runs and the mixes of its own ranking, not the newest stored ranking's or
+    the other configuration's nodes; run folders are stored relative to the results folder, so a copy of the
+    folder reads its own logs."""
+    import shutil
+    cfg = tiny_experiment(tmp_path, benchmarks=(("bench1", "eth3d"),))
+    longer = ["--set", "schedule.finetune.iters=3"]
+    rc, ranked = run_json(capsys, cfg, "rank", "--quiet", "--json")
+    assert rc == 0
+    rc, _ = run_json(capsys, cfg, "status", "--json")
+    mine = {n["key"] for n in _["nodes"]}
+    assert run_json(capsys, cfg, *longer, "rank", "--quiet", "--json")[0] == 0
+    store = store_of(tmp_path)
+    assert store.ranking(store.experiment("tiny").id).id != ranked["ranking_id"]   # the newest is the other's
+    rc, status = run_json(capsys, cfg, "status", "--json")
+    assert rc == 0 and {n["key"] for n in status["nodes"]} == mine and status["other_nodes"] == 2 * 2
+    rc, every = run_json(capsys, cfg, "status", "--all", "--json")       # the latest run's nodes
+    assert len(every["nodes"]) == len(mine) and len({n["key"] for n in every["nodes"]} - mine) == 4
+    rc, shown = run_json(capsys, cfg, "config", "show", "--json")
+    planned = {n["key"]: n["name"] for n in shown["nodes"]}
+    assert {k for k, name in planned.items() if not name.startswith(("mix:", "eval:MIX"))} == mine
+    order = [e["dataset"] for e in ranked["entries"]]
+    mixes = {name for name in planned.values() if name.startswith("mix:")}
+    assert mixes == {f"mix:{k}" for k in range(1, len(order) + 1)}
+    # logs of a name stored twice: the current configuration's node, the other listed
+    other = next(n for n in store.nodes() if n.name == "finetune:ALP" and n.key not in mine)
+    rc, log = run_json(capsys, cfg, "logs", "finetune:ALP", "--json")
+    assert rc == 0 and log["node"] in mine and log["name"] == "finetune:ALP"
+    # the store keeps run folders relative to the results folder; a copy reads its own
+    assert all(not Path(n.run_dir).is_absolute() for n in store.nodes() if n.run_dir)
+    copy = tmp_path / "copy"
+    shutil.copytree(tmp_path / "results", copy)
+    rc, copied = run_json(capsys, cfg, "--results", str(copy), "logs", log["node"], "--json")
+    assert rc == 0 and copied["log"].startswith(str(copy)) and copied["records"] == log["records"]
+    assert other.key not in copied["log"]

@@ -55,6 +55,20 @@ class Located:
                                   f"--results DIR or --store URL")
         return Store(self.store_url, create=create)
 
+    def current_plan(self, store, experiment, command: str):
+        """{key: node} of the configuration's current plan (`CurrentResults.planned`), or None with the store
+        alone, or with a warning when the configuration cannot be planned here (its data unreadable)."""
+        if self.config is None or experiment is None or experiment.name != self.config.name:
+            return None
+        import sys
+        from orchestrator.results.current import current_results
+        try:
+            return {n.key: n for n in current_results(store, self.config, experiment.id).planned()}
+        except StereoError as exc:
+            print(f"orchestrate {command}: warning: cannot plan the configuration here ({exc}); showing every "
+                  f"node stored for {experiment.name!r}", file=sys.stderr)
+            return None
+
     def stored_experiment(self, store):
         """The experiment row, or a StereoError that says what was looked for and how to make it."""
         experiment = store.experiment(self.experiment)

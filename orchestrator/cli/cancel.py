@@ -44,9 +44,10 @@ def cancel_nodes(store, nodes, runs_dir: Path) -> tuple[list[dict], list[dict]]:
     """Mark, scancel and release `nodes`; returns (cancelled, skipped) as rows for the output."""
     from orchestrator.running.executors.slurm_accounting import CANCEL_FILE, newest_job_id
     from orchestrator.store import INTERRUPTED
+    from orchestrator.store.engine import run_folder
     cancelled, skipped, ids = [], [], []
     for n in nodes:
-        run_dir = Path(n.run_dir) if n.run_dir else runs_dir / n.key
+        run_dir = run_folder(n.run_dir, runs_dir.parent, n.key)
         job_id = newest_job_id(run_dir, n.job_id)
         if job_id is None:
             skipped.append({"key": n.key, "name": n.name, "job_id": n.job_id,

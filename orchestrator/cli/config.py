@@ -68,31 +68,32 @@ def _configured(args):
 
 
 def planned_nodes(located) -> list[dict]:
-    """Name, kind and key of every node `rank` plans, and the mixes' when the store holds a ranking."""
-    from orchestrator.planning.plan import Planner
-    config = located.config
-    planner = Planner(config)
-    plan, _, _ = planner.rank_plan()
-    nodes = list(plan)
-    ranking = _stored_ranking(located)
-    if ranking is not None and ranking.entries:
-        order = [e["dataset"] for e in sorted(ranking.entries, key=lambda e: e["rank"])]
-        mixes, _ = planner.mix_plan(order, len(order), ranking.id)
-        nodes += [n for n in mixes if n.key not in plan.nodes]
-    return [{"name": n.name, "kind": n.kind, "key": n.key} for n in nodes]
-
-
-def _stored_ranking(located):
+    """Name, kind and key of every node of the current plan (`CurrentResults.planned`: every model's rank nodes,
+    and the mixes of the ranking `mix` would use, when the store holds one); without a stored experiment, what
+    `rank` plans for every model."""
+    from orchestrator.planning.plan import model_planners
+    from orchestrator.results.current import current_results
     from stereo.errors import StereoError
+    config = located.config
+    store = None
     try:
         store = located.open_store()
+        exp = store.experiment(config.name)
     except StereoError:
-        return None
+        exp = None
     try:
-        exp = store.experiment(located.experiment)
-        return store.ranking(exp.id) if exp else None
+        if exp is not None:
+            nodes = current_results(store, config, exp.id).planned()
+        else:
+            planner, *others = model_planners(config)
+            plan, _, _ = planner.rank_plan()
+            for other in others:
+                plan.extend(other.baseline_plan()[0])
+            nodes = list(plan)
     finally:
-        store.close()
+        if store is not None:
+            store.close()
+    return [{"name": n.name, "kind": n.kind, "key": n.key} for n in nodes]
 
 
 def _shown(raw) -> dict:

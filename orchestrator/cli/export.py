@@ -104,7 +104,11 @@ def export_table(store, experiment, current=None) -> dict:
                      "evaluations": evals, "imported_kind": row.kind, "source": row.source})
     for r in rows:
         r.pop("state", None)
-    return {"experiment": experiment.name, "protocol": experiment.protocol, "benchmarks": benchmarks, "rows": rows}
+    out = {"experiment": experiment.name, "protocol": experiment.protocol, "benchmarks": benchmarks, "rows": rows}
+    if current is not None:   # the ranking whose ranks the rows show, and how it was made
+        out["ranking"] = {"id": current.ranking.id, "strategy": current.strategy,
+                          "fractions": (current.ranking.basis or {}).get("fractions")} if current.ranking else None
+    return out
 
 
 def earlier_rows(store, current) -> list[dict]:

@@ -36,9 +36,17 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def find_node(store, experiment_id: int | None, pattern: str):
+def find_node(store, experiment_id: int | None, pattern: str, current: dict | None = None):
+    """The node `pattern` names (a key prefix or a name). Of several, the current plan's (`current`: its keys),
+    then the experiment's; the others are listed on stderr."""
     matches = store.find_nodes(pattern)
-    if experiment_id is not None and len(matches) > 1:
+    if current is not None and len(matches) > 1 and sum(n.key in current for n in matches) == 1:
+        chosen = next(n for n in matches if n.key in current)
+        others = ", ".join(f"[{n.key}]" for n in matches if n is not chosen)
+        print(f"# {pattern!r}: showing the current configuration's node [{chosen.key}]; also stored under this "
+              f"name: {others} (give more of the key to see one)", file=sys.stderr)
+        return chosen
+    if experiment_id is not None and len(matches) > 1:   # else the experiment's (its latest run's) nodes
         mine = {n.key for n in store.nodes(experiment_id=experiment_id)}
         matches = [n for n in matches if n.key in mine] or matches
     if not matches:
@@ -80,10 +88,12 @@ def run(args) -> int:
         exp = store.experiment(located.experiment)
         if exp is None and not store.find_nodes(args.node):
             located.stored_experiment(store)          # says what was looked for and which command makes it
-        node = find_node(store, exp.id if exp else None, args.node)
+        current = located.current_plan(store, exp, "logs") if len(store.find_nodes(args.node)) > 1 else None
+        node = find_node(store, exp.id if exp else None, args.node, current)
     finally:
         store.close()
-    run_dir = Path(node.run_dir) if node.run_dir else located.results / "runs" / node.key
+    from orchestrator.store.engine import run_folder
+    run_dir = run_folder(node.run_dir, located.results, node.key)
     training = not args.job and (node.kind in ("pretrain", "finetune", "mix") or (run_dir / TRAIN_LOG).is_file())
     path = run_dir / (TRAIN_LOG if training else "job.log")
     print(f"# {node.name} [{node.key}] {node.state}, attempts {node.attempts}: {path}", file=sys.stderr)

@@ -28,6 +28,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-run", action="store_true",
                    help="run nothing to get a ranking: refuse (exit 2, with the reason) unless the stored ranking "
                         "was made from the current fine-tunes with the configured metrics and protocol")
+    p.add_argument("--ranking", choices=["auto", "full", "budget"], default="auto",
+                   help="which stored ranking: auto (a full ranking when one is current, else a budgeted one from "
+                        "`rank --budget halving`), full, or budget (refused when none of that kind is current)")
     add_run_arguments(p)
     p.set_defaults(func=run)
 
@@ -45,14 +48,18 @@ def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tu
         ranking_id = store.add_ranking(experiment_id, entries, failures, source="imported")
         return 0, {"ranking_id": ranking_id, "entries": entries, "failures": failures}
     from orchestrator.results.current import current_results
-    current = current_results(store, config, experiment_id, planned=planned)
+    choice = getattr(args, "ranking", "auto") or "auto"
+    current = current_results(store, config, experiment_id, planned=planned, ranking=choice)
     stored, reason = current.ranking, current.ranking_problem
     if stored is not None and not stored.entries:
         reason = "the stored ranking ranks no dataset"
     elif stored is not None and args.retry_failed and stored.failures:
         reason = "--retry-failed: the stored ranking left datasets out"
     elif stored is not None:
-        return 0, {"ranking_id": stored.id, "entries": stored.entries, "failures": stored.failures}
+        return 0, {"ranking_id": stored.id, "entries": stored.entries, "failures": stored.failures,
+                   "strategy": current.strategy}
+    if choice == "budget":   # a budgeted ranking is made by `rank --budget`, never silently by a full rank
+        raise StereoError(f"mix --ranking budget: {reason}")
     if getattr(args, "no_run", False):
         raise StereoError(f"mix --no-run: the stored ranking cannot be used: {reason}; run `orchestrate rank` (or "
                           f"mix without --no-run)")
@@ -70,6 +77,9 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
         raise StereoError(f"--up-to {args.up_to} is larger than the number of training datasets "
                           f"({len(config.train)})")
     rank_code, ranking = resolve_ranking(config, store, experiment_id, args, planned)
+    strategy = ranking.get("strategy") or (ranking.get("budget") or {}).get("strategy") or "full"
+    if not args.quiet:
+        print(f"mix: from ranking #{ranking['ranking_id']} ({strategy} ranking)", file=sys.stderr)
     order = [e["dataset"] for e in ranking["entries"]]
     if args.up_to > len(order):
         failed = ", ".join(f"{f['dataset']} ({f['reason']})" for f in ranking["failures"]) or "none"
@@ -97,7 +107,8 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
         metrics = model_metrics(store, node.key, config)
         rows.append({"model": model, "k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics,
                      "mean": mean_of(metrics, benchmarks)})
-    return max(rank_code, report.exit_code), {"ranking_id": ranking["ranking_id"], "ranking": ranking["entries"],
+    return max(rank_code, report.exit_code), {"ranking_id": ranking["ranking_id"], "ranking_strategy": strategy,
+                                              "ranking": ranking["entries"],
                                               "failures": ranking["failures"], "ranking_model": config.model.display,
                                               "baselines": baselines(config, store, planners[0]), "mixes": rows}
 

@@ -80,7 +80,9 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         code, outcome = _run_full(config, store, experiment_id, args, planned)
         planner, base = outcome.pop("planner"), outcome.pop("base")
         finetunes = ranked_nodes(outcome["entries"], outcome["failures"])
-    outcome["basis"] = ranking_basis(planner, finetunes)
+    # the basis says how the ranking was made: a budgeted one never passes for a full one (results.current)
+    outcome["basis"] = ranking_basis(planner, finetunes, outcome["budget"]["strategy"], outcome["entries"],
+                                     outcome["failures"])
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
                                    basis=outcome["basis"])
     if outcome["budget"]["strategy"] != "full":  # kept apart too: the report's budget table after a full run

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import sys
 import time
+from pathlib import Path
 
 from orchestrator.cli.common import emit_json
 
@@ -37,6 +38,9 @@ def register(subparsers) -> None:
     p.add_argument("--state", action="append", default=[], choices=STATES,
                    help="only nodes in this state (repeatable)")
     p.add_argument("--failed", action="store_true", help="only failed, interrupted and stale nodes")
+    p.add_argument("--all", action="store_true",
+                   help="the nodes the experiment's latest run linked, whatever configuration it ran (default: "
+                        "the current configuration's plan)")
     p.add_argument("--watch", nargs="?", type=float, const=5.0, default=None, metavar="SECONDS",
                    help="refresh in place every SECONDS (5 when not given) until nothing runs or is pending")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -48,19 +52,22 @@ def natural_key(text: str) -> list:
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", text)]
 
 
-def node_rows(store, experiment_id: int) -> list[dict]:
-    """Every node of the experiment as a plain row, in plan order (kind, then name in natural order)."""
-    from pathlib import Path
+def node_rows(store, experiment_id: int, results=None, keys=None) -> list[dict]:
+    """Every node of the experiment (or the stored nodes of `keys`: a plan's) as a plain row, in plan order
+    (kind, then name in natural order); run folders are read under `results` (default: the store's folder)."""
     from orchestrator.running.display import last_log_record
+    from orchestrator.store.engine import results_folder_of, run_folder
     from orchestrator.store import RUNNING
     now = time.time()
     rows = []
-    nodes = store.nodes(experiment_id=experiment_id)
+    nodes = store.nodes(list(keys)) if keys is not None else store.nodes(experiment_id=experiment_id)
+    results = results if results is not None else (results_folder_of(store.url) or Path("results"))
+    folders = {n.key: run_folder(n.run_dir, results, n.key) for n in nodes}
     for n in nodes:
         progress = None
         iters = (n.spec.get("stop_at") or (n.spec.get("schedule") or {}).get("iters")) if n.kind in TRAINED else None
         if n.kind in TRAINED and n.run_dir and n.state != "done":
-            rec = last_log_record(Path(n.run_dir))
+            rec = last_log_record(folders[n.key])
             if rec:
                 progress = {"iter": rec.get("iter"), "iters": iters, "loss": rec.get("loss"),
                             "it_s": rec.get("it_s"), "eta_s": rec.get("eta_s")}
@@ -74,7 +81,8 @@ def node_rows(store, experiment_id: int) -> list[dict]:
                      "code_dirty": n.code_dirty})
     # nodes run as Slurm jobs: newest job and its state
     from orchestrator.running.executors.slurm_accounting import node_slurm_states
-    slurm = node_slurm_states((n.key, n.job_id, n.run_dir) for n in nodes if n.state != "done")
+    slurm = node_slurm_states((n.key, n.job_id, str(folders[n.key]) if n.run_dir else None) for n in nodes
+                              if n.state != "done")
     for r in rows:
         r["slurm"] = slurm.get(r["key"])
     order = {kind: i for i, kind in enumerate(KIND_ORDER)}
@@ -169,7 +177,11 @@ def snapshot(located, args) -> tuple[dict, list[str]]:
     store = located.open_store()
     try:
         exp = located.stored_experiment(store)
-        rows = node_rows(store, exp.id)
+        current = None if getattr(args, "all", False) else located.current_plan(store, exp, "status")
+        # the current configuration's plan, read by key (the experiment links the latest run's nodes, which may
+        # be another configuration's); what the latest run linked beyond it is counted
+        rows = node_rows(store, exp.id, located.results, keys=current)
+        other = 0 if current is None else sum(n.key not in current for n in store.nodes(experiment_id=exp.id))
     finally:
         store.close()
     summ = summary(rows)
@@ -177,8 +189,12 @@ def snapshot(located, args) -> tuple[dict, list[str]]:
     counts: dict[str, int] = {}
     for r in shown:
         counts[r["state"]] = counts.get(r["state"], 0) + 1
-    obj = {"experiment": exp.name, "store": located.store_display, "counts": counts, "summary": summ, "nodes": shown}
+    obj = {"experiment": exp.name, "store": located.store_display, "counts": counts, "summary": summ, "nodes": shown,
+           "other_nodes": other}
     lines = render(exp.name, summ, shown, len(rows))
+    if other:
+        lines.append(f"({other} node(s) of another configuration's latest run of {exp.name!r} not shown; --all "
+                     f"shows that run's nodes)")
     earlier = earlier_plan(located, exp.id)
     if earlier:
         obj["earlier_plan"] = earlier

@@ -18,8 +18,10 @@ from orchestrator.report.budget_table import load_budget
 from orchestrator.report.curves import load_curves
 from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow, RowGroup
 from orchestrator.report.render import ReportError
+from orchestrator.results.current import ranking_strategy
 from orchestrator.results.stored import image_values
 from orchestrator.store import Node, Prediction as StoredPrediction
+from orchestrator.store.engine import results_folder_of, run_folder
 from stereo.datasets import build_dataset
 from stereo.errors import StereoError
 
@@ -104,7 +106,14 @@ def describe_ranking(ranking) -> str | None:
     basis = (ranking.basis or {}).get("benchmarks") or {}
     by = ", ".join(f"{b}: {v['metric']}" for b, v in basis.items())
     protocols = sorted({v["protocol"] for v in basis.values()})
-    return f"#{ranking.id} ({ranking.source}, {when}" + (f"; {by}; protocol {', '.join(protocols)}" if by else "") + ")"
+    strategy = ranking_strategy(ranking)
+    how = "full ranking" if strategy == "full" else f"{strategy} budget ranking"
+    if strategy != "full":   # a budgeted ranking says how far each dataset went
+        fractions = (ranking.basis or {}).get("fractions") or {e["dataset"]: e.get("fraction_reached")
+                                                               for e in ranking.entries or []}
+        how += " (" + ", ".join(f"{d} {f:.2g}" for d, f in fractions.items() if f is not None) + " of the schedule)"
+    return (f"#{ranking.id} ({ranking.source}, {how}, {when}" + (f"; {by}; protocol {', '.join(protocols)}" if by
+                                                                 else "") + ")")
 
 
 def _imported(store) -> list[ResultRow]:
@@ -146,7 +155,8 @@ def _predictions(store, data: ReportData, evaluations: dict) -> None:
         row, ev = evaluations[eid]
         path = Path(path)
         if not path.is_absolute() and run_dirs.get(ev.node_key):  # written relative to the job's run folder
-            path = Path(run_dirs[ev.node_key]) / path
+            path = run_folder(run_dirs[ev.node_key], results_folder_of(store.url) or Path("results"),
+                              ev.node_key) / path
         data.predictions.append(Prediction(row=row.name, benchmark=ev.benchmark, image=image, path=path))
     _left_images(data, {evaluations[eid][1].benchmark: eval_specs.get(evaluations[eid][1].node_key)
                         for eid, _, _ in found})

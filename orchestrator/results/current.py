@@ -29,13 +29,32 @@ def scored_protocol(planner: Planner, benchmark) -> str:
     return planner.config.protocol + ("+all-pixels" if planner.unmasked(benchmark) else "")
 
 
-def ranking_basis(planner: Planner, finetunes: dict[str, str]) -> dict:
-    """What a ranking is made from: per benchmark the metric and protocol, and per dataset the key of the trained
-    node it ranked: the fine-tune, also where `rank --budget halving` stopped it early (the entry then names the
-    segment it reached), so that `mix` builds on a halving ranking of the current fine-tunes."""
+def ranking_basis(planner: Planner, finetunes: dict[str, str], strategy: str = "full",
+                  entries: list[dict] = (), failures: list[dict] = ()) -> dict:
+    """What a ranking is made from: per benchmark the metric and protocol, per dataset the key of the trained
+    node it ranked (the fine-tune, also where `rank --budget halving` stopped it early, so that `mix` can build
+    on a halving ranking of the current fine-tunes), the strategy that made it ("full", or the budget strategy)
+    and the fraction of its schedule each dataset reached (1 for a full ranking)."""
     return {"benchmarks": {b.benchmark: {"metric": b.metric, "protocol": scored_protocol(planner, b)}
                            for b in planner.config.benchmarks},
-            "finetunes": dict(finetunes)}
+            "finetunes": dict(finetunes), "strategy": strategy,
+            "fractions": {e["dataset"]: float(e.get("fraction_reached", 1.0)) for e in [*entries, *failures]}}
+
+
+def ranking_strategy(ranking) -> str | None:
+    """"full" or the budget strategy a stored ranking was made by; a ranking stored before the basis named it
+    is a halving one where its entries record the fraction they reached."""
+    if ranking is None:
+        return None
+    strategy = (ranking.basis or {}).get("strategy")
+    if strategy:
+        return strategy
+    budgeted = any("fraction_reached" in e for e in [*(ranking.entries or []), *(ranking.failures or [])])
+    return "halving" if budgeted else "full"
+
+
+#: `--ranking` choices: the full ranking when one is current, else a budgeted one ("auto"); or only one kind
+RANKING_CHOICES = ("auto", "full", "budget")
 
 
 def ranked_nodes(entries: list[dict], failures: list[dict]) -> dict[str, str]:
@@ -74,7 +93,7 @@ class CurrentResults:
     singles: dict[str, PlanNode]
     nodes: dict[str, Any]                                  # stored Node rows of the planned keys
     evaluations: dict[str, Any]                            # evaluation node key -> stored Evaluation (done)
-    ranking: Any = None                                    # newest stored Ranking made from the current basis
+    ranking: Any = None                                    # the stored Ranking that counts (see `choose`)
     ranking_problem: str | None = None                     # why the newest stored ranking does not count
     mix_ranking: Any = None                                # the ranking snapshot the mixes were built from
     mixes: list[PlanNode] = field(default_factory=list)   # MIX_k of mix_ranking that are in the store
@@ -83,6 +102,7 @@ class CurrentResults:
     experiment_id: int | None = None
     keys: set = field(default_factory=set)                 # every key the current configuration plans
     rekeyed: dict = field(default_factory=dict)            # {earlier scheme: stored nodes moved to current keys}
+    others: list[Planner] = field(default_factory=list)   # the other configured models' planners
     _earlier: list | None = None
 
     def earlier(self) -> list[tuple]:
@@ -104,6 +124,27 @@ class CurrentResults:
                 f"version {', '.join(versions)}): the current configuration plans other keys (its computation or "
                 f"configuration changed since); `orchestrate export --all` exports them, named so")
         return {"results": len(rows), "program_versions": versions, "note": note}
+
+    def planned(self) -> list[PlanNode]:
+        """Every node of the current plan, stored or not: `rank`'s (every model's baseline and evaluations) and
+        the mixes `mix` builds for every model from the ranking that counts (none without one). What `config
+        show`, `status` and `logs` show."""
+        nodes = {n.key: n for n in self.plan}
+        for other in self.others:
+            nodes.update((n.key, n) for n in other.baseline_plan()[0] if n.key not in nodes)
+        order = mix_order(self.ranking, self.config) if self.ranking is not None else []
+        for p in [self.planner, *self.others] if order else []:
+            try:
+                mix_plan, _ = p.mix_plan(order, len(order), self.ranking.id)
+            except ConfigError:
+                continue
+            nodes.update((n.key, n) for n in mix_plan if n.key not in nodes)
+        return list(nodes.values())
+
+    @property
+    def strategy(self) -> str | None:
+        """How the ranking shown was made: "full", or the budget strategy ("halving")."""
+        return ranking_strategy(self.ranking)
 
     @property
     def benchmarks(self) -> list[str]:
@@ -159,6 +200,18 @@ class CurrentResults:
                 "state": row.state if row is not None else "not run"}
 
 
+def mix_order(ranking, config: ExperimentConfig) -> list[str]:
+    """The datasets of a ranking in rank order, up to the first one no longer configured (MIX_k of a ranking
+    with a removed dataset lost its meaning from there on)."""
+    configured = {d.name for d in config.train}
+    order = []
+    for entry in sorted(ranking.entries or [], key=lambda e: e["rank"]):
+        if entry["dataset"] not in configured:
+            break
+        order.append(entry["dataset"])
+    return order
+
+
 def _mix_ranking(store, experiment_id: int, current_ranking):
     """The ranking snapshot the experiment's mixes were built from (the latest mix run's), else the current."""
     ids = [link.ranking_id for link in store.links(experiment_id) if link.role == "mix" and link.ranking_id]
@@ -169,11 +222,31 @@ def _mix_ranking(store, experiment_id: int, current_ranking):
     return current_ranking
 
 
+def choose_ranking(stored: list, basis: dict, choice: str = "auto") -> tuple[Any, str | None]:
+    """(the ranking that counts, or None with why) among stored rankings, newest first: those made from the
+    current basis; of them a full one, a budgeted one only where no full one exists (`choice` "auto"), or only
+    the kind asked for ("full", "budget")."""
+    if not stored:
+        return None, "no ranking is stored yet"
+    matching = [r for r in stored if basis_problem(r.basis, basis) is None]
+    full = [r for r in matching if ranking_strategy(r) == "full"]
+    budgeted = [r for r in matching if ranking_strategy(r) != "full"]
+    found = {"auto": full or budgeted, "full": full, "budget": budgeted}[choice]
+    if found:
+        return found[0], None
+    if matching:   # of the current basis, but not of the kind asked for
+        kind = "full" if choice == "full" else "budgeted"
+        return None, (f"no {kind} ranking of the current fine-tunes is stored (run `orchestrate rank"
+                      f"{' --budget halving' if choice == 'budget' else ''}`)")
+    return None, basis_problem(stored[0].basis, basis)
+
+
 def current_results(store, config: ExperimentConfig, experiment_id: int, *, planner: Planner | None = None,
-                    planned=None) -> CurrentResults:
+                    planned=None, ranking: str = "auto") -> CurrentResults:
     """The results of the current configuration's plan (rank plan, and the mixes of the ranking they came from).
 
-    `planned` is a (planner, plan, baseline, singles) tuple already made (`orchestrator.planning.plan.plan_rank`)."""
+    `planned` is a (planner, plan, baseline, singles) tuple already made (`orchestrator.planning.plan.plan_rank`);
+    `ranking` one of RANKING_CHOICES (a full ranking counts over a budgeted one unless "budget" is asked)."""
     if planned is None:
         planner = planner or Planner(config)
         plan, base, singles = planner.rank_plan()
@@ -188,19 +261,14 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
             combined.add(e)
     rekeyed = adopt_earlier(store, config, combined)   # old results whose inputs are proven equal: current keys
     basis = ranking_basis(planner, {name: node.key for name, node in singles.items()})
-    stored = store.rankings(experiment_id, source="measured")
-    problem = basis_problem(stored[0].basis, basis) if stored else "no ranking is stored yet"
-    # the newest ranking made from the current basis (an older configuration's later ranking does not count)
-    ranking = next((r for r in stored if basis_problem(r.basis, basis) is None), None)
-    mix_ranking = _mix_ranking(store, experiment_id, ranking)
+    # the newest ranking made from the current basis (an older configuration's later ranking does not count),
+    # a full one before a budgeted one
+    chosen, problem = choose_ranking(store.rankings(experiment_id, source="measured"), basis, ranking)
+    mix_ranking = _mix_ranking(store, experiment_id, chosen)
     mixes: list[PlanNode] = []
     mixed = Plan()
     if mix_ranking is not None:
-        order = []
-        for entry in mix_ranking.entries:  # a dataset no longer configured ends the order (MIX_k lost its meaning)
-            if entry["dataset"] not in {d.name for d in config.train}:
-                break
-            order.append(entry["dataset"])
+        order = mix_order(mix_ranking, config)
         for p, other in [(planner, None), *zip(others, other_models)]:
             if not order:
                 break
@@ -224,8 +292,8 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     model_keys += [n.key for b, ms in other_models for n in (b, *ms)]
     evaluations = {e.node_key: e for e in store.evaluations(model_keys=model_keys) if e.node_key in keys}
     return CurrentResults(store=store, config=config, planner=planner, plan=plan, baseline=base, singles=singles, nodes=nodes,
-                          evaluations=evaluations, ranking=ranking, ranking_problem=problem,
-                          mix_ranking=mix_ranking, mixes=mixes, other_models=other_models,
+                          evaluations=evaluations, ranking=chosen, ranking_problem=problem,
+                          mix_ranking=mix_ranking, mixes=mixes, other_models=other_models, others=others,
                           experiment_id=experiment_id, keys=keys, rekeyed=rekeyed)
 
 

@@ -99,7 +99,7 @@ class Scheduler:
             hooks = getattr(self._executor, "resubmit_hooks", None)
             if hooks is not None:  # a job submitted again (Slurm requeue) has a new id: keep the node's current
                 hooks.append(lambda job: self.store.set_job(job.task.key, self.owner, job.job_id,
-                                                            str(job.task.run_dir)))
+                                                            self._stored_run_dir(job.task.run_dir)))
         return self._executor
 
     def close(self) -> None:
@@ -112,6 +112,15 @@ class Scheduler:
         spec = dict(node.spec, inputs=inputs)
         return Task(key=node.key, kind=node.kind, name=node.name, spec=spec, run_dir=(self.runs_dir / node.key).resolve(),
                     gpus=node.gpus)
+
+    def _stored_run_dir(self, run_dir: Path) -> str:
+        """A run folder as the store keeps it: relative to the results folder (`runs/KEY`; read back with
+        `orchestrator.store.engine.run_folder`), so that a copied results folder reads its own runs."""
+        results = self.runs_dir.resolve().parent
+        try:
+            return str(Path(run_dir).resolve().relative_to(results))
+        except ValueError:   # a run folder outside the results folder: kept as it is
+            return str(run_dir)
 
     def _drop(self, key: str) -> None:
         with self._lock:
@@ -217,7 +226,7 @@ class Scheduler:
                 display.event(f"FAILED  {node.name}: cannot start the job: {exc}")
                 return True
             display.event(f"start   {node.name}" + (f" (attempt {info.attempts})" if info.attempts > 1 else ""))
-        self.store.set_job(node.key, self.owner, job.job_id, str(task.run_dir))
+        self.store.set_job(node.key, self.owner, job.job_id, self._stored_run_dir(task.run_dir))
         self.running[node.key] = job
         return True
 

@@ -99,6 +99,25 @@ def usable_folder(folder: Path, what: str) -> Path:
     return folder
 
 
+def run_folder(stored: str | None, results, key: str) -> Path:
+    """A node's run folder. Stored relative to the results folder (`runs/KEY`), so that a copied or moved
+    results folder reads its own runs; an absolute path (stored by older versions) is read where it points
+    unless this results folder holds that run itself (a copy then never reads the original's logs)."""
+    results = Path(results)
+    mine = results / "runs" / key
+    if not stored:
+        return mine
+    path = Path(stored)
+    if not path.is_absolute():
+        return results / path
+    return mine if mine.is_dir() or not path.is_dir() else path
+
+
+def results_folder_of(url: str) -> Path | None:
+    """The results folder of a SQLite store file (its folder), None for a server."""
+    return Path(url[len("sqlite:///"):]).parent if url.startswith("sqlite:///") else None
+
+
 class StoreBase:
     """The connection and what every query module shares. Every public method runs in its own short transaction."""
 
