@@ -118,10 +118,12 @@ def relative_position_index(window: tuple[int, int]) -> torch.Tensor:
 def init_linear_and_norm(m: nn.Module) -> None:
     """The transformer initialisation upstream applies module by module: linear weights N(0, 0.02) truncated,
     zero biases; LayerNorm/BatchNorm scale 1, shift 0."""
-    if isinstance(m, nn.Linear):
-        trunc_normal_(m.weight, std=0.02)
-        if m.bias is not None:
-            nn.init.zeros_(m.bias)
-    elif isinstance(m, (nn.LayerNorm, nn.BatchNorm2d)) and m.weight is not None:
+    is_norm = isinstance(m, (nn.LayerNorm, nn.BatchNorm2d)) and m.weight is not None
+    if not (is_norm or isinstance(m, nn.Linear)):
+        return
+    if is_norm:
         nn.init.ones_(m.weight)
+    else:
+        trunc_normal_(m.weight, std=0.02)
+    if m.bias is not None:
         nn.init.zeros_(m.bias)
