@@ -173,3 +173,36 @@ def halved_tau(halved: dict, full: dict) -> float:
     ref = [e["dataset"] for e in full["entries"]]
     order = [e["dataset"] for e in halved["entries"]]
     return kendalltau([ref.index(x) for x in order], range(len(order))).statistic
+
+
+@pytest.mark.slow
+def test_seed_replicates_are_trained_exported_and_scored_against_each_other(tmp_path, capsys):
+    path = tiny_experiment(tmp_path, iters=4, train=("alpha", "beta", "gamma"), name="replicated",
+                           extra={"evaluation": {"at": [0.5, 1.0]}})
+    data = yaml.safe_load(path.read_text())
+    data["replicates"] = 2
+    for b in data["benchmarks"]:
+        b["metric"] = "epe"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    results = tmp_path / "r"
+    capsys.readouterr()
+    assert main(["--config", str(path), "--results", str(results), "rank", "--quiet", "--json"]) == 0
+    ranked = json.loads(capsys.readouterr().out)
+    out = tmp_path / "curves.csv"
+    assert main(["--config", str(path), "--results", str(results), "export", "--curves", "--out", str(out)]) == 0
+    sets = {c.replicate: c for c in read_curves(out)}
+    assert sorted(sets) == [0, 1]
+    # replicate 0 is the ranked fine-tune; replicate 1 trained with another seed, so its errors differ
+    assert {s.dataset: s.node for s in sets[0].final()} == {e["dataset"]: e["node"] for e in ranked["entries"]}
+    finals = {r: {s.dataset: s.mean(c.benchmarks) for s in c.final()} for r, c in sets.items()}
+    assert finals[0] != finals[1]
+    capsys.readouterr()
+    assert main(["--config", str(path), "--results", str(results), "budget", "simulate", "--strategy", "full",
+                 "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["reference"] == "other replicates" and result["replicates"] == [0, 1]
+    (s,) = result["strategies"]
+    order = {r: sorted(f, key=lambda d: (f[d], d)) for r, f in finals.items()}
+    from scipy.stats import kendalltau
+    expected = kendalltau([order[1].index(x) for x in order[0]], range(3)).statistic
+    assert [p["kendall_tau"] for p in s["replicates"]] == pytest.approx([expected, expected])

@@ -85,3 +85,32 @@ def test_critical_path_orders_long_chains_first(experiment):
     assert prio[base.key] > max(prio[s.key] for s in singles.values()) > 0
     evals = [n for n in plan if n.kind == "evaluate"]
     assert all(prio[e.key] == e.cost for e in evals)
+
+
+def test_a_replicate_differs_from_replicate_0_only_by_its_seed(experiment):
+    from orchestrator.planning.plan import replicate_seed
+    one = load_config(experiment)
+    three = load_config(experiment, ["replicates=3"])
+    assert one.replicates == 1 and three.replicates == 3
+    plan1, _, singles1 = Planner(one).rank_plan()
+    planner = Planner(three)
+    plan3, base, singles3 = planner.rank_plan()
+    # replicate 0 keeps today's keys: the whole single-replicate plan is inside the three-replicate one
+    assert {n: s.key for n, s in singles3.items()} == {n: s.key for n, s in singles1.items()}
+    assert set(plan1.nodes) < set(plan3.nodes)
+    reps = planner.replicates(base)
+    assert [r for r, _ in reps] == [1, 2]
+    seeds = {0}
+    for r, nodes in reps:
+        for name, node in nodes.items():
+            assert node.key in plan3.nodes and node.role == "replicate"
+            zero = singles3[name].inputs
+            assert {k for k in zero if zero[k] != node.inputs[k]} == {"seed"}
+            assert node.inputs["seed"] == replicate_seed(one.seed, r) == node.spec["seed"]
+            seeds.add(node.inputs["seed"])
+    assert len(seeds) == 3 and replicate_seed(5, 0) == 5
+    # 2 more fine-tunes per dataset, each evaluated on every benchmark
+    extra = len(plan3.nodes) - len(plan1.nodes)
+    assert extra == 2 * len(one.train) * (1 + len(one.benchmarks))
+    with pytest.raises(ConfigError, match="replicates.*at least 1"):
+        load_config(experiment, ["replicates=0"])

@@ -67,12 +67,14 @@ def load_curve_sets(args):
     from orchestrator.cli._locate import locate
     from orchestrator.cli.export import recorded_curves
     located = locate(args)
-    curves = recorded_curves(located, "budget simulate")
-    incomplete = [d for d in curves.datasets if curves.iters not in curves.points.get(d, {})]
-    if incomplete:
-        raise StereoError(f"the store has no final point (the full fine-tune) of {', '.join(incomplete)}: a replay "
-                          f"is scored against the full ranking; run `orchestrate rank --budget full` first")
-    return [curves], located.store_display
+    sets = recorded_curves(located, "budget simulate")
+    for curves in sets:
+        incomplete = [d for d in curves.datasets if curves.iters not in curves.points.get(d, {})]
+        if incomplete:
+            raise StereoError(f"the store has no final point (the full fine-tune) of {', '.join(incomplete)} "
+                              f"(replicate {curves.replicate}): a replay is scored against the full ranking; run "
+                              f"`orchestrate rank --budget full` first")
+    return sets, located.store_display
 
 
 def run(args) -> int:

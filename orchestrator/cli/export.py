@@ -236,8 +236,9 @@ def output_format(args) -> str:
     return suffix if suffix in FORMATS else "csv"
 
 
-def recorded_curves(located, command: str):
-    """The configured experiment's recorded learning curves (`orchestrator.results.curves.stored_curves`)."""
+def recorded_curves(located, command: str) -> list:
+    """The configured experiment's recorded learning curves, one `CurveSet` per seed replicate
+    (`orchestrator.results.curves.stored_curves`)."""
     from orchestrator.results.current import current_results
     from orchestrator.results.curves import stored_curves
     if located.config is None:
@@ -247,7 +248,9 @@ def recorded_curves(located, command: str):
     try:
         experiment = located.stored_experiment(store)
         current = current_results(store, located.config, experiment.id)
-        return stored_curves(store, located.config, experiment.id, current.singles)
+        replicates = [(0, current.singles), *current.planner.replicates(current.baseline)]
+        return [stored_curves(store, located.config, experiment.id, singles, replicate=r)
+                for r, singles in replicates]
     finally:
         store.close()
 
@@ -275,12 +278,12 @@ def _write(args, fmt: str, obj_or_frame, what: str, n_lines: int | None = None) 
 def _export_curves(args, fmt: str, located) -> int:
     """`export --curves`: the current configuration's recorded learning curves (orchestrator.results.curves)."""
     from orchestrator.results.curves import curve_records, curves_frame
-    curves = recorded_curves(located, "export --curves")
+    sets = recorded_curves(located, "export --curves")
     if fmt == "json":
-        return _write(args, fmt, {"experiment": curves.experiment,
-                                  "points": curve_records(curves, per_image=args.per_image)}, "")
-    return _write(args, fmt, curves_frame([curves], per_image=args.per_image),
-                  f"curve lines of {curves.experiment!r}")
+        return _write(args, fmt, {"experiment": sets[0].experiment,
+                                  "points": [r for c in sets for r in curve_records(c, per_image=args.per_image)]},
+                      "")
+    return _write(args, fmt, curves_frame(sets, per_image=args.per_image), f"curve lines of {sets[0].experiment!r}")
 
 
 def run(args) -> int:

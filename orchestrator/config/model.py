@@ -220,6 +220,7 @@ class ExperimentConfig:
     protocol: str = "stereo-anything"
     seed: int = 0
     revision: int | str = 0
+    replicates: int = 1               # seed replicates of each fine-tune (`replicate_seed`)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

@@ -10,6 +10,7 @@ pseudo-stereo source written by `stereo.pseudo`, whose output folder is the trai
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import functools
 import json
 import os
@@ -176,19 +177,21 @@ class Planner:
     # ---------------------------------------------------------------------------------------- model nodes
     def _training(self, kind: str, name: str, datasets: Sequence[DatasetConfig], init: PlanNode | None,
                   role: str, label: str, k: int | None = None, ranking_id: int | None = None,
-                  schedule: str | None = None) -> PlanNode:
+                  schedule: str | None = None, replicate: int = 0) -> PlanNode:
         cfg = self.config
+        seed = replicate_seed(cfg.seed, replicate)
         sched = cfg.schedule(schedule or kind)
         synths = [s for s in (self.synth_node(d) for d in datasets) if s is not None]
         inputs = {"kind": kind, "model": self.model.to_spec(), "init": init.key if init else None,
                   "datasets": [self.identity(d) for d in datasets], "schedule": schedule_identity(sched.to_spec()),
-                  "seed": cfg.seed, "revision": cfg.revision}
+                  "seed": seed, "revision": cfg.revision}
         deps = ([init.key] if init else []) + [s.key for s in synths]
         spec = {"kind": kind, "model": self.model.to_spec(), "model_label": self.model.display,
                 "init": init.key if init else None,
                 "datasets": [d.to_spec() for d in datasets],
                 "synth": {d.name: self.synth_node(d).key for d in datasets if d.synth},
-                "schedule": sched.to_spec(), "seed": cfg.seed, "tracking": self.tracking(self._tag(name))}
+                "schedule": sched.to_spec(), "seed": seed, "tracking": self.tracking(self._tag(name)),
+                **({"replicate": replicate} if replicate else {})}
         return PlanNode(key=content_key(inputs), inputs=inputs, kind=kind, name=self._tag(name), spec=spec, deps=deps,
                         role=role,
                         label=self._tag(label, " "),
@@ -248,7 +251,12 @@ class Planner:
             raise ConfigError(f"{where} {ckpt} ({layout} layout) does not fit the configured model {configured!r}: "
                               f"{problem}", source=str(self.config.path), key=where)
 
-    def finetune(self, ds: DatasetConfig, init: PlanNode) -> PlanNode:
+    def finetune(self, ds: DatasetConfig, init: PlanNode, replicate: int = 0) -> PlanNode:
+        """Replicate 0 is the ranked fine-tune (role single); replicate r > 0 differs only by its seed
+        (`replicate_seed`), named `finetune:LABEL#r` with role `replicate`."""
+        if replicate:
+            return self._training("finetune", f"finetune:{ds.label}#{replicate}", [ds], init, role="replicate",
+                                  label=f"{ds.name}#{replicate}", replicate=replicate)
         return self._training("finetune", f"finetune:{ds.label}", [ds], init, role="single", label=ds.name)
 
     def mix(self, datasets: Sequence[DatasetConfig], k: int, init: PlanNode, ranking_id: int | None) -> PlanNode:
@@ -305,7 +313,15 @@ class Planner:
         plan = Plan()
         base = self._with_evals(plan, self.pretrain())
         singles = {ds.name: self._with_evals(plan, self.finetune(ds, base)) for ds in self.config.train}
+        for _, nodes in self.replicates(base):
+            for node in nodes.values():
+                self._with_evals(plan, node)
         return plan, base, singles
+
+    def replicates(self, base: PlanNode) -> list[tuple[int, dict[str, PlanNode]]]:
+        """[(r, {dataset name: fine-tune replicate r})] for r = 1 .. replicates - 1 (`replicates:`)."""
+        return [(r, {ds.name: self.finetune(ds, base, replicate=r) for ds in self.config.train})
+                for r in range(1, self.config.replicates)]
 
     def mix_plan(self, order: Sequence[str], up_to: int, ranking_id: int | None) -> tuple[Plan, list[PlanNode]]:
         """MIX_k = the top-k datasets of `order` (best first), for k = 1..up_to, each evaluated everywhere."""
@@ -319,6 +335,15 @@ class Planner:
         datasets = [self.config.dataset(name) for name in order]
         mixes = [self._with_evals(plan, self.mix(datasets[:k], k, base, ranking_id)) for k in range(1, up_to + 1)]
         return plan, mixes
+
+
+def replicate_seed(seed: int, replicate: int) -> int:
+    """The seed of seed replicate `replicate`: `seed` itself for replicate 0 (today's keys stay), else a hash of
+    (seed, replicate) below 2**31."""
+    if not replicate:
+        return int(seed)
+    digest = hashlib.sha256(f"replicate:{int(seed)}:{int(replicate)}".encode()).digest()
+    return int.from_bytes(digest[:4], "big") & 0x7FFFFFFF
 
 
 def model_planners(config: ExperimentConfig) -> list[Planner]:

@@ -11,7 +11,8 @@ measured (what the halving rule's bootstrap resamples). The flat format has one 
 `batch` and `node` (the key of the trained node evaluated) are optional when reading (`iters` is then the final
 point's iteration, `batch` 1). With `--per-image` the per-image values are added as lines whose `image` names
 the image (the headline line has an empty `image`). Every dataset needs a final point (fraction 1): it is the
-full-budget result a replay is scored against. Replicate 0 is today's single run (seed replicates: issue 20.1).
+full-budget result a replay is scored against. Replicate 0 is the ranked fine-tune; `replicates: N` adds
+replicates 1..N-1, the same fine-tunes with derived seeds (`planning.plan.replicate_seed`).
 """
 from __future__ import annotations
 
@@ -136,13 +137,15 @@ def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -
     return {key: sorted(fractions) for key, fractions in out.items()}
 
 
-def stored_curves(store, config, experiment_id: int, singles: Mapping[str, object]) -> CurveSet:
-    """The experiment's recorded curves (replicate 0): every done segment of each current fine-tune and the
-    finished fine-tune, each with its evaluations (points missing an evaluation are left out)."""
+def stored_curves(store, config, experiment_id: int, singles: Mapping[str, object],
+                  replicate: int = 0) -> CurveSet:
+    """The experiment's recorded curves of one seed replicate (`singles`: its fine-tune per dataset): every done
+    segment of each fine-tune and the finished fine-tune, each with its evaluations (points missing an
+    evaluation are left out)."""
     sched = config.schedule("finetune")
     iters, batch = int(sched.iters), int(sched.batch_size)
     fractions = stored_fractions(store, experiment_id, singles)
-    out = CurveSet(experiment=config.name, model=config.model.display, replicate=0, iters=iters, batch=batch,
+    out = CurveSet(experiment=config.name, model=config.model.display, replicate=replicate, iters=iters, batch=batch,
                    benchmarks=[b.benchmark for b in config.benchmarks],
                    metrics={b.benchmark: b.metric for b in config.benchmarks},
                    datasets=[ds.name for ds in config.train])
