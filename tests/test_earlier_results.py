@@ -147,8 +147,10 @@ def test_rekey_moves_a_node_with_everything_that_names_it(url):
     exp = store.upsert_experiment("e", "stereo-anything", ["eth3d"], {})
     store.add_nodes([{"key": "old-m", "kind": "finetune", "name": "finetune:A", "spec": {}, "deps": [],
                       "role": "single", "label": "A", "datasets": ["A"]},
-                     {"key": "old-e", "kind": "evaluate", "name": "eval:A@eth3d", "spec": {}, "deps": ["old-m"],
-                      "role": "eval", "label": "A@eth3d"},
+                     {"key": "old-e", "kind": "evaluate", "name": "eval:A@eth3d", "spec": {"model_node": "old-m"},
+                      "deps": ["old-m"], "role": "eval", "label": "A@eth3d"},
+                     {"key": "seg", "kind": "segment", "name": "finetune:A@1", "spec": {"segment_of": "old-m",
+                      "resume": None, "dataset": {"root": "old-m/x"}}, "deps": [], "role": "segment", "label": "A@1"},
                      {"key": "new-m", "kind": "finetune", "name": "finetune:A", "spec": {}, "deps": [],
                       "role": "single", "label": "A-new"}], exp)
     for key in ("old-m", "old-e"):
@@ -163,9 +165,11 @@ def test_rekey_moves_a_node_with_everything_that_names_it(url):
     assert store.node("old-m") is None and store.node("new-m").state == DONE
     assert store.node("new-m").result["outputs"]["checkpoint"] == "/runs/old-m/final.pt"
     assert store.node("new-e").deps == ["new-m"] and store.node("new-e").key_scheme == "content-1"
+    assert store.node("new-e").spec == {"model_node": "new-m"}       # the references in specs follow, whole keys only
+    assert store.node("seg").spec == {"segment_of": "new-m", "resume": None, "dataset": {"root": "old-m/x"}}
     [ev] = store.evaluations(model_keys=["new-m"])
     assert ev.node_key == "new-e" and [im.metrics for im in store.image_metrics(ev.id)] == [{"bad1": 2.5}]
-    assert {link.node_key: link.label for link in store.links(exp)} == {"new-m": "A", "new-e": "A@eth3d"}
+    assert {link.node_key: link.label for link in store.links(exp)} == {"new-m": "A", "new-e": "A@eth3d", "seg": "A@1"}
     assert store.ranking(exp).entries[0]["node"] == "new-m" and store.ranking(exp).basis["finetunes"] == {"A": "new-m"}
     assert [a.node_key for a in store.attempts()] == ["new-m", "new-e"]
     assert [(r.old_key, r.new_key, r.scheme) for r in store.rekeyed()] == [("old-m", "new-m", "test-scheme"),
@@ -175,5 +179,105 @@ def test_rekey_moves_a_node_with_everything_that_names_it(url):
     assert store.claim("run", "o", 60)
     assert store.rekey({"newer": "run"}, "s", "content-1") == {}   # a running node is never replaced
     with store.engine.connect() as conn:
-        assert conn.execute(text("SELECT count(*) FROM nodes")).scalar() == 3
+        assert conn.execute(text("SELECT count(*) FROM nodes")).scalar() == 4
     store.close()
+
+
+def _rewrite_everywhere(db: Path, mapping: dict[str, str]) -> int:
+    """Replace every occurrence of each key of `mapping` by its value in every text column of every table of the
+    SQLite store `db` (plain string replacement, whatever the column means); key schemes back to none, as a store
+    made before they were recorded. Returns the rows changed."""
+    changed = 0
+    with sqlite3.connect(db) as con:
+        tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
+        for table in tables:
+            columns = [r[1] for r in con.execute(f"PRAGMA table_info({table})")]
+            for rowid, *values in con.execute(f"SELECT rowid, {', '.join(columns)} FROM {table}").fetchall():
+                new = list(values)
+                for i, value in enumerate(values):
+                    if isinstance(value, str):
+                        for a, b in mapping.items():
+                            new[i] = new[i].replace(a, b)
+                if new != values:
+                    sets = ", ".join(f"{c} = ?" for c in columns)
+                    con.execute(f"UPDATE {table} SET {sets} WHERE rowid = ?", [*new, rowid])
+                    changed += 1
+        con.execute("UPDATE nodes SET key_scheme = NULL")
+    return changed
+
+
+@pytest.mark.slow
+def test_a_paused_fine_tune_is_rekeyed_with_its_segments_and_their_curve(tmp_path, capsys):
+    """A fine-tune evaluated at half its schedule (`evaluation: {at: [0.5, 1.0]}`) stored under the earlier keys
+    (the previous release's derivation of the same plan): its segments and their evaluations move with it,
+    their `segment_of`/`resume`/`model_node` follow, the learning curve keeps its intermediate points and `rank`
+    runs nothing."""
+    import sys
+    import pandas as pd
+    sys.path.insert(0, str(Path(__file__).parent))
+    from orchestrator_data import tiny_experiment
+    from orchestrator.config import load_config
+    from orchestrator.planning.earlier import SCHEMES, earlier_keys
+    from orchestrator.planning.plan import Planner
+    from orchestrator.planning.segments import SEGMENT
+    path = tiny_experiment(tmp_path, iters=4, train=("alpha", "beta"), name="paused",
+                           extra={"evaluation": {"at": [0.5, 1.0]}})
+    results = tmp_path / "r"
+    code, out, err = run(capsys, path, results, "rank", "--quiet", "--json")
+    assert code == 0, err
+    first = json.loads(out)
+    before = pd.read_csv(_curves(capsys, path, results, tmp_path / "before.csv"))
+    assert sorted(set(before["iteration"])) == [2, 4] and len(before) == 2 * 2 * 2   # datasets x iterations x benchmarks
+
+    config = load_config(path)
+    plan, _, _ = Planner(config).rank_plan()
+    segments = {n.key for n in plan if n.kind == SEGMENT}
+    assert len(segments) == 2
+    current_to_earlier = {new: old for old, new in earlier_keys(config, plan, SCHEMES[0],
+                                                                list(plan.nodes)).items()}
+    # the datasets' mtime fingerprints differ from their content ones: the segments move, and more
+    assert segments <= set(current_to_earlier) and len(current_to_earlier) > len(segments)
+    db = results / "experiments.db"
+    assert _rewrite_everywhere(db, current_to_earlier) > 0
+    with sqlite3.connect(db) as con:
+        stored = {k for (k,) in con.execute("SELECT key FROM nodes")}
+    assert not stored & set(current_to_earlier) and set(current_to_earlier.values()) <= stored
+
+    after = pd.read_csv(_curves(capsys, path, results, tmp_path / "after.csv"))   # the first planning command
+    store = Store(f"sqlite:///{db}", create=False)
+    try:
+        for key in segments:
+            node = store.node(key)
+            assert node is not None and node.state == DONE and node.key_scheme is not None
+            assert node.spec["segment_of"] in plan.nodes and node.spec["segment_of"] == plan.nodes[key].spec["segment_of"]
+            assert node.spec["resume"] == plan.nodes[key].spec["resume"]
+            assert sorted(node.deps) == sorted(plan.nodes[key].deps)
+        for n in plan:
+            stored_node = store.node(n.key)
+            assert stored_node is not None and stored_node.state == DONE, n.name
+            for field in ("segment_of", "resume", "model_node"):
+                assert stored_node.spec.get(field) == n.spec.get(field), (n.name, field)
+            assert sorted(stored_node.deps) == sorted(n.deps), n.name
+        assert not any(store.node(old) for old in current_to_earlier.values())
+    finally:
+        store.close()
+    columns = ["dataset", "iteration", "benchmark", "value"]
+    assert (after[columns].sort_values(columns).reset_index(drop=True)
+            .equals(before[columns].sort_values(columns).reset_index(drop=True)))
+    assert sorted(set(after["node"])) == sorted(set(before["node"]))   # the current keys again
+
+    with sqlite3.connect(db) as con:
+        attempts = con.execute("SELECT count(*) FROM attempts").fetchone()[0]
+    code, out, err = run(capsys, path, results, "rank", "--json")
+    assert code == 0, err
+    assert f"{len(plan)}/{len(plan)} nodes done (0 run now)" in err, err       # nothing trained or evaluated again
+    with sqlite3.connect(db) as con:
+        assert con.execute("SELECT count(*) FROM attempts").fetchone()[0] == attempts
+        assert {k for (k,) in con.execute("SELECT key FROM nodes")} == set(plan.nodes)
+    assert {e["node"] for e in json.loads(out)["entries"]} == {e["node"] for e in first["entries"]}
+
+
+def _curves(capsys, config: Path, results: Path, out: Path) -> Path:
+    code, _, err = run(capsys, config, results, "export", "--curves", "--out", str(out))
+    assert code == 0, err
+    return out

@@ -37,7 +37,8 @@ class RekeyQueries(StoreBase):
     def rekey(self, mapping: dict[str, str], scheme: str, key_scheme: str) -> dict[str, str]:
         """Move each done node `old` of `mapping` (old key -> new key) to its new key, in one transaction: the node
         row with its result, its evaluation (rows keep their ids: per-image metrics and predictions follow), its
-        attempts, its experiment links, other nodes' deps and evaluations' model keys, the rankings' node keys.
+        attempts, its experiment links, the keys nodes name in their deps or spec (a segment's `segment_of` and
+        `resume`, an evaluation's `model_node`, a model's `resume`), evaluations' model keys, the rankings' node keys.
         A new key already stored is replaced only while it holds no result (pending, failed, interrupted: never
         run to the end). Returns the pairs moved; each is recorded in `rekeys`."""
         if not mapping:
@@ -64,7 +65,8 @@ class RekeyQueries(StoreBase):
             for old, new in moved.items():
                 row = {c: getattr(old_rows[old], c) for c in columns}
                 s.expunge(old_rows[old])
-                row.update(key=new, deps=_renamed(row["deps"], moved), key_scheme=key_scheme)
+                row.update(key=new, deps=_renamed(row["deps"], moved), spec=_renamed(row["spec"], moved),
+                           key_scheme=key_scheme)
                 s.execute(Node.__table__.insert(), [row])
             old_keys = list(moved)
             for old, new in moved.items():
@@ -83,11 +85,11 @@ class RekeyQueries(StoreBase):
                 if (data["experiment_id"], moved[data["node_key"]]) not in taken:
                     s.execute(ExperimentNode.__table__.insert(), [dict(data, node_key=moved[data["node_key"]])])
             s.execute(delete(ExperimentNode).where(ExperimentNode.node_key.in_(old_keys)))
-            # other nodes naming a moved node among their deps
-            for key, deps in s.execute(select(Node.key, Node.deps)).all():
-                new_deps = _renamed(deps, moved)
-                if new_deps != deps:
-                    s.execute(update(Node).where(Node.key == key).values(deps=new_deps)
+            # other nodes naming a moved node among their deps or in their spec
+            for key, deps, spec in s.execute(select(Node.key, Node.deps, Node.spec)).all():
+                new_deps, new_spec = _renamed(deps, moved), _renamed(spec, moved)
+                if (new_deps, new_spec) != (deps, spec):
+                    s.execute(update(Node).where(Node.key == key).values(deps=new_deps, spec=new_spec)
                               .execution_options(synchronize_session=False))
             for ranking in s.scalars(select(Ranking)):
                 entries, failures, basis = (_renamed(ranking.entries, moved), _renamed(ranking.failures, moved),
