@@ -1,6 +1,6 @@
-"""`orchestrate models list | import-checkpoint | bench`: the built-in models, bringing foreign weights (OpenStereo's
-model zoo, plain state dicts) into the project's checkpoint format with their provenance, and step timings for
-dry-run estimates."""
+"""`orchestrate models list | import-checkpoint | bench | export`: the built-in models, bringing foreign weights
+(OpenStereo's model zoo, plain state dicts) into the project's checkpoint format with their provenance, step
+timings for dry-run estimates, and a trained model as ONNX / TorchScript (the work is in `stereo.models.export`)."""
 from __future__ import annotations
 
 import argparse
@@ -78,11 +78,54 @@ def register(subparsers) -> None:
                        help="fp32, or the trainer's CUDA autocast (amp) bf16 / fp16 (default fp32)")
     bench.add_argument("--model-args", default=None, metavar="JSON", help="model arguments as a JSON object")
     bench.add_argument("--json", action="store_true", help="print one JSON object on stdout: the measurement")
+    register_export(actions)
     parser.set_defaults(func=run)
 
 
+def register_export(actions) -> None:
+    from stereo.models.export import DEFAULT_SIZE, FORMATS
+    exp = actions.add_parser(
+        "export", help="write a trained model as ONNX or TorchScript for deployment",
+        description="Loads CKPT strictly into NAME and writes a network taking (left, right) - float32 1x3xHxW (batch 1), "
+                    "ImageNet-normalised RGB - and returning 1x1xHxW disparity in px. Height and width are dynamic "
+                    "in multiples of the model's divisor (32): pad other images bottom/right by edge replication "
+                    "and crop back, as `orchestrate evaluate` does. The written file is then run (onnxruntime on "
+                    "CPU, or the TorchScript archive) at the export size and one other size against PyTorch and "
+                    "the largest differences printed. ONNX needs the onnx extra: pip install "
+                    "'stereo-anything-orchestrator[onnx]'. On any error nothing is written and the exit status is 2.",
+        epilog="Example:\n  orchestrate models export lightstereo-s --checkpoint sceneflow_s.pt --format onnx "
+               "--out lightstereo_s.onnx\n", formatter_class=argparse.RawDescriptionHelpFormatter)
+    exp.add_argument("name", metavar="NAME", help="the model the checkpoint holds (models list)")
+    exp.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint (any layout models loads)")
+    exp.add_argument("--format", choices=FORMATS, default="onnx", help="onnx (default) or torchscript")
+    exp.add_argument("--height", type=int, default=DEFAULT_SIZE[0], help=f"example height (default {DEFAULT_SIZE[0]})")
+    exp.add_argument("--width", type=int, default=DEFAULT_SIZE[1], help=f"example width (default {DEFAULT_SIZE[1]})")
+    exp.add_argument("--model-args", default=None, metavar="JSON",
+                     help="model arguments (default: the ones our checkpoints record, else the model's defaults)")
+    exp.add_argument("--out", default=None, metavar="FILE", help="file to write (default: CKPT with .onnx / .pt)")
+    exp.add_argument("--no-check", action="store_true", help="skip running the written file against PyTorch")
+    exp.add_argument("--json", action="store_true", help="print one JSON object on stdout: the summary")
+
+
 def run(args) -> int:
-    return {"list": run_list, "import-checkpoint": run_import, "bench": run_bench}[args.models_action](args)
+    return {"list": run_list, "import-checkpoint": run_import, "bench": run_bench,
+            "export": run_export}[args.models_action](args)
+
+
+def run_export(args) -> int:
+    from stereo.models.export import export_checkpoint
+
+    summary = export_checkpoint(args.name, args.checkpoint, args.format, out=args.out, height=args.height,
+                                width=args.width, check=not args.no_check,
+                                model_args=None if args.model_args is None else parse_model_args(args.model_args))
+    if args.json:
+        emit_json(summary)
+        return 0
+    checks = "; ".join(f"{c['size'][0]}x{c['size'][1]}: max |diff| {c['max_abs_diff_px']:.2e} px"
+                       for c in summary.get("checks", []))
+    print(f"wrote {summary['out']}: {summary['model']} as {summary['format']} (H, W dynamic, multiples of "
+          f"{summary['size_divisor']}){'; against PyTorch: ' + checks if checks else ''}", file=sys.stderr)
+    return 0
 
 
 def run_bench(args) -> int:
