@@ -19,6 +19,7 @@ import sqlite3
 from pathlib import Path
 
 import pytest
+import yaml
 from sqlalchemy import text
 
 from test_postgres_store import pg_url  # noqa: F401  (fixture: a fresh PostgreSQL schema per test)
@@ -184,9 +185,10 @@ def test_rekey_moves_a_node_with_everything_that_names_it(url):
 
 
 def _rewrite_everywhere(db: Path, mapping: dict[str, str]) -> int:
-    """Replace every occurrence of each key of `mapping` by its value in every text column of every table of the
-    SQLite store `db` (plain string replacement, whatever the column means); key schemes back to none, as a store
-    made before they were recorded. Returns the rows changed."""
+    """Replace each key of `mapping` by its value wherever it is a whole value in every text column of every table
+    of the SQLite store `db` (a column's value, or a string in its JSON: whatever the column means); key schemes
+    back to none, as a store made before they were recorded. Paths (run folders, checkpoints) are left as they are,
+    the checkpoints' own records of them with them. Returns the rows changed."""
     changed = 0
     with sqlite3.connect(db) as con:
         tables = [r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")]
@@ -196,8 +198,11 @@ def _rewrite_everywhere(db: Path, mapping: dict[str, str]) -> int:
                 new = list(values)
                 for i, value in enumerate(values):
                     if isinstance(value, str):
+                        if value in mapping:
+                            new[i] = mapping[value]
+                            continue
                         for a, b in mapping.items():
-                            new[i] = new[i].replace(a, b)
+                            new[i] = new[i].replace(f'"{a}"', f'"{b}"')
                 if new != values:
                     sets = ", ".join(f"{c} = ?" for c in columns)
                     con.execute(f"UPDATE {table} SET {sets} WHERE rowid = ?", [*new, rowid])
@@ -281,3 +286,76 @@ def _curves(capsys, config: Path, results: Path, out: Path) -> Path:
     code, _, err = run(capsys, config, results, "export", "--curves", "--out", str(out))
     assert code == 0, err
     return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("first", ["export", "rank"])
+def test_a_halving_store_under_earlier_keys_keeps_its_pauses_and_continues_them(tmp_path, capsys, first):
+    """`rank --budget halving` stored under the earlier keys: the paused fine-tunes' segments are not in the plan
+    of `export --curves` or of a full `rank`, yet the first such command (either) moves them (and their
+    evaluations) to the keys derived from the planned fine-tunes, the curves keep the points at the pause, and
+    `rank` continues the stopped runs from their segments instead of training them again."""
+    import sys
+    import pandas as pd
+    sys.path.insert(0, str(Path(__file__).parent))
+    from orchestrator_data import tiny_experiment
+    from orchestrator.config import load_config
+    from orchestrator.planning.earlier import SCHEMES, earlier_keys
+    from orchestrator.planning.plan import plan_rank
+    from orchestrator.planning.segments import SEGMENT
+    from orchestrator.results.budget import rungs
+    path = tiny_experiment(tmp_path, iters=4, train=("alpha", "beta", "gamma"), name="halved")
+    data = yaml.safe_load(path.read_text())
+    for b in data["benchmarks"]:    # the end-point error: it moves with every iteration
+        b["metric"] = "epe"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    results = tmp_path / "r"
+    code, out, err = run(capsys, path, results, "rank", "--budget", "halving", "--keep", "1", "--eta", "100",
+                         "--quiet", "--json")
+    assert code == 0, err
+    before = pd.read_csv(_curves(capsys, path, results, tmp_path / "before.csv"))
+    assert sorted(set(before["iteration"])) == [1, 4] and len(before[before["iteration"] == 1]) == 3 * 2
+
+    config = load_config(path)
+    _, plan, _, singles = plan_rank(config, rungs(config, 100))        # the halving's plan: its segments in it
+    segments = {n.key: n for n in plan if n.kind == SEGMENT}
+    assert len(segments) == 3
+    current_to_earlier = {new: old for old, new in earlier_keys(config, plan, SCHEMES[0], list(plan.nodes)).items()}
+    assert set(segments) <= set(current_to_earlier)
+    db = results / "experiments.db"
+    assert _rewrite_everywhere(db, current_to_earlier) > 0
+    with sqlite3.connect(db) as con:
+        attempts = dict(con.execute("SELECT node_key, count(*) FROM attempts GROUP BY node_key").fetchall())
+    assert not set(attempts) & set(current_to_earlier)
+
+    if first == "export":           # planned without the pauses
+        after = pd.read_csv(_curves(capsys, path, results, tmp_path / "after.csv"))
+        columns = ["dataset", "iteration", "benchmark", "value", "node"]
+        assert (after[columns].sort_values(columns).reset_index(drop=True)
+                .equals(before[columns].sort_values(columns).reset_index(drop=True)))   # the same points, current keys
+    else:
+        ranked = run(capsys, path, results, "rank", "--json")
+        assert ranked[0] == 0, ranked[2]
+        after = pd.read_csv(_curves(capsys, path, results, tmp_path / "after.csv"))
+        at_pause = ["dataset", "benchmark", "value", "node"]
+        assert (after[after["iteration"] == 1][at_pause].sort_values(at_pause).reset_index(drop=True)
+                .equals(before[before["iteration"] == 1][at_pause].sort_values(at_pause).reset_index(drop=True)))
+    store = Store(f"sqlite:///{db}", create=False)
+    try:
+        for key, seg in segments.items():
+            node = store.node(key)
+            assert node is not None and node.state == DONE, seg.name
+            assert node.spec["segment_of"] == seg.spec["segment_of"] and node.deps == seg.deps
+    finally:
+        store.close()
+
+    code, out, err = run(capsys, path, results, "rank", "--json")
+    assert code == 0, err
+    with sqlite3.connect(db) as con:
+        now = dict(con.execute("SELECT node_key, count(*) FROM attempts GROUP BY node_key").fetchall())
+        spec = {k: json.loads(s) for k, s in con.execute("SELECT key, spec FROM nodes")}
+    for key in segments:               # each pause trained once, under its earlier key, before the move
+        assert now[key] == attempts[current_to_earlier[key]]
+    for name, node in singles.items():  # every fine-tune finished, continuing its segment
+        assert spec[node.key]["resume"] == next(k for k, s in segments.items() if s.spec["segment_of"] == node.key)
+    assert len(json.loads(out)["entries"]) == 3

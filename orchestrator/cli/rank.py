@@ -96,6 +96,7 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
 
 def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, dict]:
     """Every fine-tune to the end of its schedule (a run paused by halving continues from its last segment)."""
+    from orchestrator.planning.earlier import adopt_earlier
     from orchestrator.planning.plan import plan_rank
     from orchestrator.results.budget import budget_figures
     from orchestrator.results.curves import stored_fractions
@@ -103,6 +104,7 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     from orchestrator.results.stored import measured_candidates
     from orchestrator.running.scheduler import execute, summarize
     planner, plan, base, singles = planned or plan_rank(config)
+    adopt_earlier(store, config, plan)     # an old store's paused runs under their current keys, found below
     paused = {key: [f for f in fs if f not in planner.fractions]
               for key, fs in stored_fractions(store, experiment_id, singles).items()}
     if any(paused.values()):

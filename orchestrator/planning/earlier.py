@@ -32,6 +32,7 @@ from typing import Callable
 
 from orchestrator.planning.graph import KEY_SCHEME, Plan, content_key
 from orchestrator.planning.plan import dataset_identity
+from orchestrator.planning.segments import SEGMENTED_KINDS, evaluations_of, segment_key
 
 
 def mtime_fingerprint(dataset, mode: str) -> str:
@@ -143,20 +144,57 @@ class _Rederive:
                 return self.key(value)
         return value
 
+    def inputs_key(self, inputs: dict) -> str | None:
+        """The key a node with these (current) inputs had under the scheme (None: none)."""
+        earlier = self._rewrite(inputs)
+        return None if earlier is None else content_key(earlier)
+
     def key(self, key: str) -> str | None:
         """The key `key`'s node had under the scheme (None: none)."""
         if key not in self.keys:
             self.keys[key] = None                      # (a reference cycle, were there one, ends here)
             node = self.plan.nodes[key]
             if node.inputs is not None:
-                inputs = self._rewrite(node.inputs)
-                self.keys[key] = None if inputs is None else content_key(inputs)
+                self.keys[key] = self.inputs_key(node.inputs)
         return self.keys[key]
+
+
+def stored_segments(store, derive: _Rederive) -> dict[str, str]:
+    """{earlier key: current key} of the stored done segments (and their evaluations) of the plan's trainings that
+    the plan does not hold: a halving run's pauses, planned again only by the command that continues them. A
+    segment's key derives from its model's key and its iteration, its evaluations' from the model's evaluations'
+    inputs and the iteration (orchestrator.planning.segments), so both are re-derived from the planned model."""
+    plan = derive.plan
+    models = {}
+    for node in plan:
+        if node.kind in SEGMENTED_KINDS:
+            old = derive.key(node.key)
+            if old is not None and old != node.key:
+                models[old] = node.key
+    if not models:
+        return {}
+    out: dict[str, str] = {}
+    for row in store.earlier_segments():
+        old_model, n = row.spec.get("segment_of"), row.spec.get("stop_at")
+        if old_model not in models or row.key in plan.nodes or n is None or row.key != segment_key(old_model, n):
+            continue
+        model = models[old_model]
+        out[row.key] = segment_key(model, n)
+        for ev in evaluations_of(plan, model):
+            if ev.inputs is not None:
+                inputs = dict(ev.inputs, iteration=int(n))
+                old = derive.inputs_key(inputs)
+                if old is not None:
+                    out[old] = content_key(inputs)
+    return out
 
 
 def earlier_keys(config, plan: Plan, scheme: EarlierScheme, keys) -> dict[str, str]:
     """{earlier key: current key} of the planned `keys` whose key the scheme derives differently."""
-    derive = _Rederive(config, plan, scheme)
+    return _earlier(_Rederive(config, plan, scheme), keys)
+
+
+def _earlier(derive: _Rederive, keys) -> dict[str, str]:
     out = {}
     for key in keys:
         old = derive.key(key)
@@ -177,11 +215,13 @@ def adopt_earlier(store, config, plan: Plan) -> dict[str, int]:
     for scheme in SCHEMES:
         if not wanted:
             break
-        mapping = earlier_keys(config, plan, scheme, wanted)
+        derive = _Rederive(config, plan, scheme)
+        mapping = _earlier(derive, wanted)
+        mapping.update(stored_segments(store, derive))
         found = store.states(list(mapping))
         done = {old: new for old, new in mapping.items() if found.get(old) == DONE}
         if done:
-            pairs = store.rekey(done, scheme.name, KEY_SCHEME)
+            pairs = store.rekey(done, scheme.name, KEY_SCHEME, references=mapping)
             if pairs:
                 moved[scheme.name] = len(pairs)
                 wanted = [k for k in wanted if k not in set(pairs.values())]

@@ -34,13 +34,23 @@ class RekeyQueries(StoreBase):
                                                                          Node.key_scheme.is_(None))) or 0
 
     @retrying
-    def rekey(self, mapping: dict[str, str], scheme: str, key_scheme: str) -> dict[str, str]:
+    def earlier_segments(self) -> list[Node]:
+        """The done segment nodes (paused trainings) whose keys were derived before key schemes were recorded."""
+        with self.session() as s:
+            return list(s.scalars(select(Node).where(Node.kind == "segment", Node.state == DONE,
+                                                     Node.key_scheme.is_(None)).order_by(Node.key)))
+
+    @retrying
+    def rekey(self, mapping: dict[str, str], scheme: str, key_scheme: str,
+              references: dict[str, str] | None = None) -> dict[str, str]:
         """Move each done node `old` of `mapping` (old key -> new key) to its new key, in one transaction: the node
         row with its result, its evaluation (rows keep their ids: per-image metrics and predictions follow), its
         attempts, its experiment links, the keys nodes name in their deps or spec (a segment's `segment_of` and
         `resume`, an evaluation's `model_node`, a model's `resume`), evaluations' model keys, the rankings' node keys.
         A new key already stored is replaced only while it holds no result (pending, failed, interrupted: never
-        run to the end). Returns the pairs moved; each is recorded in `rekeys`."""
+        run to the end). `references`: more {old key: new key} proven equal whose nodes do not move (a stopped
+        training never done under its old key): the keys named in deps, specs and rankings follow them too.
+        Returns the pairs moved; each is recorded in `rekeys`."""
         if not mapping:
             return {}
         with self.session() as s:
@@ -61,11 +71,12 @@ class RekeyQueries(StoreBase):
                 s.execute(delete(ExperimentNode).where(ExperimentNode.node_key.in_(blocking)))
                 s.execute(delete(Node).where(Node.key.in_(blocking)))
                 s.flush()
+            names = {**{o: n for o, n in (references or {}).items() if o != n}, **moved}
             columns = [c.key for c in Node.__table__.columns]
             for old, new in moved.items():
                 row = {c: getattr(old_rows[old], c) for c in columns}
                 s.expunge(old_rows[old])
-                row.update(key=new, deps=_renamed(row["deps"], moved), spec=_renamed(row["spec"], moved),
+                row.update(key=new, deps=_renamed(row["deps"], names), spec=_renamed(row["spec"], names),
                            key_scheme=key_scheme)
                 s.execute(Node.__table__.insert(), [row])
             old_keys = list(moved)
@@ -87,13 +98,13 @@ class RekeyQueries(StoreBase):
             s.execute(delete(ExperimentNode).where(ExperimentNode.node_key.in_(old_keys)))
             # other nodes naming a moved node among their deps or in their spec
             for key, deps, spec in s.execute(select(Node.key, Node.deps, Node.spec)).all():
-                new_deps, new_spec = _renamed(deps, moved), _renamed(spec, moved)
+                new_deps, new_spec = _renamed(deps, names), _renamed(spec, names)
                 if (new_deps, new_spec) != (deps, spec):
                     s.execute(update(Node).where(Node.key == key).values(deps=new_deps, spec=new_spec)
                               .execution_options(synchronize_session=False))
             for ranking in s.scalars(select(Ranking)):
-                entries, failures, basis = (_renamed(ranking.entries, moved), _renamed(ranking.failures, moved),
-                                            _renamed(ranking.basis, moved))
+                entries, failures, basis = (_renamed(ranking.entries, names), _renamed(ranking.failures, names),
+                                            _renamed(ranking.basis, names))
                 if (entries, failures, basis) != (ranking.entries, ranking.failures, ranking.basis):
                     ranking.entries, ranking.failures, ranking.basis = entries, failures, basis
             s.flush()
