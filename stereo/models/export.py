@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
+from stereo.models.checkpoint import load_model
 from stereo.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 FORMATS = ("onnx", "torchscript")
@@ -223,8 +224,6 @@ def export_checkpoint(model_name: str, checkpoint: str | Path, fmt: str, out: st
     """`orchestrate models export`: the checkpoint loaded strictly into `model_name` (a checkpoint of another
     model is refused before anything is written), then `export_model`. `out` defaults to the checkpoint's path
     with the format's suffix."""
-    from stereo.models import load_model
-
     if fmt not in FORMATS:
         raise ModelError(f"export format {fmt!r} unknown; choose {' or '.join(FORMATS)}")
     checkpoint = Path(checkpoint)
