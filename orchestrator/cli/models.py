@@ -9,6 +9,7 @@ from pathlib import Path
 
 from orchestrator.cli.common import emit_json, parse_model_args
 from stereo.errors import ModelError
+from stereo.export_formats import DEFAULT_SIZE, FORMATS
 
 LAYOUT_HELP = """\
 Checkpoint layouts every network loads (strictly: every key, with its shape):
@@ -83,7 +84,6 @@ def register(subparsers) -> None:
 
 
 def register_export(actions) -> None:
-    from stereo.models.export import DEFAULT_SIZE, FORMATS
     exp = actions.add_parser(
         "export", help="write a trained model as ONNX or TorchScript for deployment",
         description="Loads CKPT strictly into NAME and writes a network taking (left, right) - float32 1x3xHxW (batch 1), "

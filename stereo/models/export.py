@@ -26,13 +26,11 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
+from stereo.export_formats import DEFAULT_SIZE, FORMATS, SUFFIX
 from stereo.models.checkpoint import load_model
 from stereo.transforms import IMAGENET_MEAN, IMAGENET_STD
 
-FORMATS = ("onnx", "torchscript")
-SUFFIX = {"onnx": ".onnx", "torchscript": ".pt"}
 DEFAULT_DIVISOR = 32
-DEFAULT_SIZE = (256, 512)        # the reference crop (H, W)
 MAX_BLOCKS = 256                 # dynamic sizes up to 256 × divisor px per side (8192 px for /32)
 CHECK_TOLERANCE_PX = 1e-2        # an export whose output differs more from PyTorch's is removed, not kept
 ONNX_EXTRA = "pip install 'stereo-anything-orchestrator[onnx]' (onnx, onnxruntime, onnxscript)"
