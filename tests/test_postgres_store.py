@@ -19,6 +19,7 @@ from sqlalchemy import create_engine, text
 from orchestrator_data import tiny_experiment
 
 from orchestrator.store import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, SCHEMA_VERSION, Store, StoreError
+from orchestrator.store.engine import run_folder
 
 SMALL_MODEL = {"max_disp": 16, "stem": 8, "feat": 16, "width": 8}
 
@@ -227,7 +228,7 @@ def test_two_orchestrators_on_one_postgresql_store_run_each_node_once(tmp_path, 
     assert len(nodes) == 4 and all(n.state == DONE and n.attempts == 1 for n in nodes), \
         [(n.name, n.state, n.attempts, n.lease_owner) for n in nodes] + [o[1][-3000:] for o in outs]
     for n in nodes:   # one process per node ever started in its run folder
-        assert len((Path(n.run_dir) / "attempts.jsonl").read_text().splitlines()) == 1
+        assert len((run_folder(n.run_dir, tmp_path / "results", n.key) / "attempts.jsonl").read_text().splitlines()) == 1
     owners = {n.lease_owner for n in nodes}   # random tokens (never a pid), one per orchestrator at most
     assert 1 <= len(owners) <= 2 and all(len(o) == 32 and int(o, 16) >= 0 for o in owners)
     rankings = [json.loads(o[0])["entries"] for o in outs]

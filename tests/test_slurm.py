@@ -19,6 +19,7 @@ import pytest
 from orchestrator_data import tiny_experiment
 
 from orchestrator.running.executors import slurm
+from orchestrator.store.engine import run_folder
 from stereo.errors import StereoError
 
 SMALL_MODEL = {"max_disp": 16, "stem": 8, "feat": 16, "width": 8}
@@ -232,10 +233,11 @@ def test_rank_through_slurm_reattaches_after_kill_and_equals_local(tmp_path, slu
         name = f"sa-{n.kind}-{n.key[:8]}"
         assert [j["id"] for j in by_name.get(name, [])] == [n.job_id], (name, jobs)
         assert by_name[name][0]["state"] == "COMPLETED"
-        assert slurm.read_job_id(Path(n.run_dir)) == n.job_id
-        task0 = json.loads((Path(n.run_dir) / "slurm_task_0.json").read_text())
+        assert slurm.read_job_id(run_folder(n.run_dir, tmp_path / "slurm", n.key)) == n.job_id
+        task0 = json.loads((run_folder(n.run_dir, tmp_path / "slurm", n.key) / "slurm_task_0.json").read_text())
         assert task0["SLURM_JOB_ID"] == n.job_id and task0["ORCHESTRATOR_THREADS"] == "1"
-    attempts = (Path(node_of(store, "pretrain").run_dir) / "attempts.jsonl").read_text().splitlines()
+    pre = node_of(store, "pretrain")
+    attempts = (run_folder(pre.run_dir, tmp_path / "slurm", pre.key) / "attempts.jsonl").read_text().splitlines()
     assert len(attempts) == 1   # re-attached, not started again
 
     reference = store_of(tmp_path / "local")
@@ -432,7 +434,7 @@ def test_ddp_training_gets_one_task_per_gpu_with_ranks(tmp_path, slurm_cluster):
     report, store = run_pretrain_only(cfg, tmp_path / "results")
     assert report.exit_code == 0, report.failed
     node = store.node(pretrain_key(cfg))
-    run_dir = Path(node.run_dir)
+    run_dir = run_folder(node.run_dir, tmp_path / "results", node.key)
     tasks = [json.loads((run_dir / f"slurm_task_{r}.json").read_text()) for r in (0, 1)]
     assert [(t["RANK"], t["WORLD_SIZE"], t["LOCAL_RANK"]) for t in tasks] == [("0", "2", "0"), ("1", "2", "1")]
     assert all(t["SLURM_JOB_ID"] == node.job_id and t["MASTER_ADDR"] for t in tasks)
@@ -473,7 +475,8 @@ def test_rank_on_a_budget_through_slurm_equals_local_and_continues_later(tmp_pat
     store = store_of(tmp_path / "slurm")
     nodes = [n for n in store.nodes() if n.state == "done"]
     assert {n.kind for n in nodes} == {"pretrain", "segment", "finetune", "evaluate"}
-    assert all(n.job_id and slurm.read_job_id(Path(n.run_dir)) == n.job_id for n in nodes)   # each a Slurm job
+    assert all(n.job_id and slurm.read_job_id(run_folder(n.run_dir, tmp_path / "slurm", n.key)) == n.job_id
+               for n in nodes)   # each a Slurm job
 
     full = run_cli("--config", str(cfg), "--results", str(tmp_path / "slurm"), "--executor", "slurm", "rank",
                    "--quiet", "--json", cwd=tmp_path)
@@ -481,10 +484,10 @@ def test_rank_on_a_budget_through_slurm_equals_local_and_continues_later(tmp_pat
     stopped = mine["rungs"][0]["stopped"][0]
     node = next(n for n in store_of(tmp_path / "slurm").nodes() if n.kind == "finetune" and n.name.endswith(
         ":" + stopped[:3].upper()))
-    log = [json.loads(line) for line in (Path(node.run_dir) / "log.jsonl").read_text().splitlines()]
+    log = [json.loads(line) for line in (run_folder(node.run_dir, tmp_path / "slurm", node.key) / "log.jsonl").read_text().splitlines()]
     assert [r["iter"] for r in log] == [3, 4]                       # only the remaining iterations
     assert run_cli("--config", str(cfg), "--results", str(tmp_path / "local"), "rank", "--quiet",
                    cwd=tmp_path).returncode == 0
-    a = torch.load(Path(node.run_dir) / "final.pt", weights_only=True)["model_state"]
+    a = torch.load(run_folder(node.run_dir, tmp_path / "slurm", node.key) / "final.pt", weights_only=True)["model_state"]
     b = torch.load(tmp_path / "local" / "runs" / node.key / "final.pt", weights_only=True)["model_state"]
     assert all(torch.allclose(a[k].float(), b[k].float(), rtol=1e-5, atol=1e-6) for k in a)
