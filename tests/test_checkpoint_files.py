@@ -154,3 +154,40 @@ def test_training_and_import_take_partial(tmp_path, capsys):
     assert main(["train", "--model", "corr2d-s", "--format", "kitti2015", "--root", str(tmp_path), "--iters", "1",
                  "--out", str(tmp_path / "x"), "--partial"]) == 2
     assert "--partial needs --init" in capsys.readouterr().err
+
+
+def test_pretrain_strict_false_fine_tunes_from_a_checkpoint_with_another_head(tmp_path, capsys):
+    """`pretrain: {checkpoint: F, strict: false}`: refused while strict (the default); partial, the pretrain node
+    loads what fits, names the rest in its log, and the fine-tunes start from that model; the node key changes."""
+    from orchestrator.config import load_config
+    from orchestrator.planning.plan import Planner
+    from orchestrator.running.jobs import PARTIAL_PRETRAIN
+    from orchestrator_data import tiny_experiment
+
+    path, source, dropped, reshaped = _other_head(tmp_path)
+    extra = {"model": {"name": "corr2d-s", "args": SMALL}, "pretrain": {"label": "SF", "checkpoint": str(path)}}
+    kw = dict(train=("alpha",), benchmarks=(("bench1", "eth3d"),), iters=1, slots=1)
+    strict = tiny_experiment(tmp_path, name="strict", extra=extra, **kw)
+    assert main(["--config", str(strict), "rank"]) == 2
+    assert "does not fit the configured model 'corr2d-s'" in capsys.readouterr().err
+
+    partial = tiny_experiment(tmp_path, name="partial", extra={**extra, "pretrain.strict": False}, **kw)
+    assert main(["--config", str(partial), "rank", "--json"]) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    node = Planner(load_config(partial)).pretrain()
+    assert node.inputs["strict"] is False and node.inputs["seed"] == 0    # in the key: they decide the result
+    loaded = list((tmp_path / "results" / "runs").glob(f"{node.key}*/{PARTIAL_PRETRAIN}"))
+    assert len(loaded) == 1
+    state = torch.load(loaded[0], weights_only=True)
+    assert state["provenance"]["partial"] is True
+    torch.manual_seed(0)                                              # the experiment's seed
+    fresh = create_model("corr2d-s", **SMALL).state_dict()
+    for k, v in state["model_state"].items():
+        expected = fresh[k] if (k in dropped or k == reshaped) else source.state_dict()[k]
+        assert torch.equal(v, expected), k
+    log = "\n".join(p.read_text(errors="replace") for p in loaded[0].parent.glob("*.log"))
+    assert f"{len(dropped)} missing ({dropped[0]}" in log and "1 unexpected (head.classifier.weight)" in log, log
+
+    scratch = tiny_experiment(tmp_path, name="scratch", extra={"pretrain.strict": False}, **kw)
+    assert main(["--config", str(scratch), "config", "check"]) == 2
+    assert "pretrain.strict" in capsys.readouterr().err

@@ -129,11 +129,13 @@ class ScheduleConfig:
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """Where the common initial model comes from: trained on `dataset`, or a given `checkpoint` file."""
+    """Where the common initial model comes from: trained on `dataset`, or a given `checkpoint` file. `strict`
+    False: a checkpoint file (this one or a model's own) is loaded partially (what fits by name and shape)."""
 
     dataset: DatasetConfig | None = None
     checkpoint: Path | None = None
     label: str = "SF"
+    strict: bool = True
 
 
 @dataclass(frozen=True)

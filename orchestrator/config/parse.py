@@ -22,6 +22,10 @@ PRETRAIN = Section("Where the common initial model comes from: trained on a data
     "dataset": Key("the pre-training dataset (SceneFlow)", section=DATASET),
     "checkpoint": Key("a checkpoint file, relative to this file", "string"),
     "label": Key("the initial model's name in tables (default SF)", "string"),
+    "strict": Key("false: load only the tensors of the checkpoint file (pretrain.checkpoint or a model's own) that "
+                  "fit the configured model by name and shape, e.g. one with another head, and print the missing "
+                  "and unexpected keys; the rest keeps the model's initialisation under the experiment's seed "
+                  "(default true: every key must match)", "boolean"),
 }, rules=({"oneOf": [{"required": ["dataset"]}, {"required": ["checkpoint"]}]},))
 
 EVALUATION = Section("Evaluation settings.", {
@@ -77,7 +81,11 @@ def parse_config(data: Any, *, source: str, lines: dict | None = None, base_dir:
         dataset=None if pre.get("dataset") is None else parse_dataset(r, pre["dataset"], ("pretrain", "dataset"),
                                                                       benchmark=False),
         checkpoint=None if pre.get("checkpoint") is None else r.path(pre["checkpoint"], ("pretrain", "checkpoint")),
-        label=r.string(pre.get("label", "SF"), ("pretrain", "label")))
+        label=r.string(pre.get("label", "SF"), ("pretrain", "label")),
+        strict=r.boolean(pre.get("strict", True), ("pretrain", "strict")))
+    if not pretrain.strict and pretrain.checkpoint is None and all(m.pretrain_checkpoint is None for m in models):
+        r.fail(("pretrain", "strict"), "strict: false applies to a checkpoint file (pretrain.checkpoint or "
+                                       "models[i].pretrain.checkpoint); pretrain.dataset trains from scratch")
     train_list = r.typed(top["train"], ("train",), list, "a list of datasets")
     train = tuple(parse_dataset(r, d, ("train", i), benchmark=False) for i, d in enumerate(train_list))
     bench_list = r.typed(top["benchmarks"], ("benchmarks",), list, "a list of benchmarks")

@@ -219,10 +219,13 @@ class Planner:
                 self._check_pretrain_checkpoint(ckpt)
             digest = file_digest(ckpt) if ckpt.is_file() else f"missing:{ckpt}"
             inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": digest}
+            # a partial load: what the file lacks is initialised under the seed (a strict load adds nothing)
+            partial = {} if cfg.pretrain.strict else {"strict": False, "seed": cfg.seed}
+            inputs.update(partial)
             return PlanNode(key=content_key(inputs), inputs=inputs, kind="pretrain",
                             name=self._tag(f"pretrain:{label}"),
                             spec={"kind": "pretrain", "model": self.model.to_spec(),
-                                  "model_label": self.model.display, "checkpoint": str(ckpt)},
+                                  "model_label": self.model.display, "checkpoint": str(ckpt), **partial},
                             deps=[], role="baseline", label=self._tag(label, " "), datasets=[], cost=1.0, gpus=0)
         ds = cfg.pretrain.dataset
         return self._training("pretrain", f"pretrain:{label}", [ds], None, role="baseline", label=label)
@@ -234,14 +237,15 @@ class Planner:
         if self.model.external:
             return
         from stereo.models import canonical_name
-        from stereo.models.checkpoint import detect_layout, model_mismatch, read_file
+        from stereo.models.checkpoint import detect_layout, model_mismatch, partial_mismatch, read_file
         where = (f"models[{self.config.models.index(self.model)}].pretrain.checkpoint"
                  if self.model.pretrain_checkpoint else "pretrain.checkpoint")
         configured = self.model.target or self.model.name
         try:
             layout, state, recorded = detect_layout(read_file(ckpt, mmap=True), ckpt)
+            fit = model_mismatch if self.config.pretrain.strict else partial_mismatch   # pretrain.strict
             problem = None if recorded is not None and recorded != canonical_name(configured)[0] else \
-                model_mismatch(state, configured, dict(self.model.args))
+                fit(state, configured, dict(self.model.args))
         except StereoError as exc:
             raise ConfigError(f"{where}: {exc}", source=str(self.config.path), key=where) from None
         if recorded is not None and recorded != canonical_name(configured)[0]:

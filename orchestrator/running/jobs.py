@@ -26,12 +26,14 @@ from orchestrator.running.executors.base import RESULT_FILE, TASK_FILE, write_js
 from orchestrator.running.external import run_external_predictions, run_external_training
 from stereo import pseudo
 from stereo.datasets import build_dataset
+from stereo.datasets.base import file_sha256
 from stereo.datasets.mixing import concat
 from stereo.errors import StereoError, TrainingError
 from stereo.tracking import log_evaluation
 
 HANDLERS: dict[str, Callable[[dict, Path], dict]] = {}
 ATTEMPTS_FILE = "attempts.jsonl"
+PARTIAL_PRETRAIN = "pretrain_partial.pt"      # pretrain: {strict: false}: the loaded model, in its run folder
 
 
 def handles(*kinds: str):
@@ -124,6 +126,23 @@ def continue_from(checkpoint: str, run_dir: Path) -> None:
     os.replace(tmp, run_dir / LAST)
 
 
+def partial_pretrain(spec: dict, ckpt: Path, run_dir: Path) -> Path:
+    """`pretrain: {strict: false}`: the configured model with what fits of `ckpt` (by name and shape; the missing
+    and unexpected keys are printed), the rest initialised under the node's seed, saved in the run folder: the
+    fine-tunes and the baseline's evaluations then load it strictly."""
+    import torch
+    from stereo.models import load_model, save_checkpoint
+    model = spec["model"]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(spec.get("seed", 0)))
+        net = load_model(ckpt, model_name=_model_name(model), model_args=dict(model.get("args") or {}), strict=False)
+    out = Path(run_dir) / PARTIAL_PRETRAIN
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(out, net, provenance={"source": str(ckpt.resolve()), "sha256": file_sha256(ckpt),
+                                          "layout": net.checkpoint_layout, "partial": True})
+    return out
+
+
 @handles("pretrain", "finetune", "mix", "segment")
 def train_node(spec: dict, run_dir: Path) -> dict:
     """Train (or resume) a model; a classical model without parameters is passed through untrained. A segment
@@ -133,6 +152,8 @@ def train_node(spec: dict, run_dir: Path) -> dict:
         ckpt = Path(spec["checkpoint"])
         if not ckpt.is_file():
             raise StereoError(f"pretrain checkpoint {ckpt} does not exist")
+        if spec.get("strict", True) is False:
+            return {"checkpoint": str(partial_pretrain(spec, ckpt, run_dir)), "iters": 0, "partial": True}
         return {"checkpoint": str(ckpt), "iters": 0}
     init = _input(spec, spec.get("init")).get("checkpoint") if spec.get("init") else None
     if not _trainable(model):

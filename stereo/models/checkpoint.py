@@ -229,15 +229,28 @@ def load_weights(model: nn.Module, state: dict[str, torch.Tensor], source: str =
 def model_mismatch(state: dict[str, torch.Tensor], model_name: str, model_args: dict | None = None) -> str | None:
     """What keeps `state` from loading strictly into `model_name(**model_args)` (None when it fits), the model
     built on the meta device (no memory for its weights) where its code allows; init-only arguments dropped."""
+    return strict_mismatch(_model_state(model_name, model_args), state)
+
+
+def partial_mismatch(state: dict[str, torch.Tensor], model_name: str, model_args: dict | None = None) -> str | None:
+    """What keeps `state` from loading even partially (`strict=False`) into `model_name(**model_args)`: None when
+    at least one tensor fits by name and shape."""
+    own = _model_state(model_name, model_args)
+    fits, _ = partial_state(own, state)
+    return None if fits else f"no tensor fits by name and shape: {strict_mismatch(own, state)}"
+
+
+def _model_state(model_name: str, model_args: dict | None) -> dict[str, torch.Tensor]:
+    """The state dict of `model_name(**model_args)` (init-only arguments dropped), built on the meta device (no
+    memory for its weights) where its code allows."""
     args = {k: v for k, v in (model_args or {}).items() if k not in INIT_ONLY_ARGS}
     try:
         with torch.device("meta"):
-            own = create_model(model_name, **args).state_dict()
+            return create_model(model_name, **args).state_dict()
     except ModelError:
         raise
     except Exception:   # a model whose construction computes with tensors: build it for real
-        own = create_model(model_name, **args).state_dict()
-    return strict_mismatch(own, state)
+        return create_model(model_name, **args).state_dict()
 
 
 def load_checkpoint(path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
