@@ -168,6 +168,34 @@ def test_a_live_halving_and_its_replay_agree_and_the_replay_writes_nothing(recor
     assert _digest(db) == before                                           # nothing written to the store
 
 
+@pytest.mark.slow
+def test_a_live_asha_and_its_replay_agree(recorded, tmp_path, capsys):
+    """`rank --budget asha` in a fresh results folder trains as ASHA's schedule on 2 slots says; after the full
+    ranking there, `budget simulate --strategy asha --slots 2` replays the same decisions and compute."""
+    path, _, _, _ = recorded
+    results = tmp_path / "r-asha"
+    capsys.readouterr()
+    assert main(["--config", str(path), "--results", str(results), "rank", "--budget", "asha", "--keep", "1",
+                 "--eta", "100", "--slots", "2", "--quiet", "--json"]) == 0
+    live = json.loads(capsys.readouterr().out)
+    # alpha, beta reach 2 first (top floor(2/100) = 0: none on), gamma then; rung 2 closes: the best goes on
+    (step,) = live["rungs"]
+    assert step["iteration"] == 2 and step["k"] == 1 and len(step["stopped"]) == 2
+    assert live["budget"] == {"strategy": "asha", "iterations_spent": 4 + 2 + 2, "iterations_full": 12,
+                              "fraction": 8 / 12}
+    assert live["makespan"] == {"iterations": 6, "slots": 2}   # 2, then gamma 2 -> 4, the best 2 more -> 6
+    assert main(["--config", str(path), "--results", str(results), "rank", "--quiet", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["--config", str(path), "--results", str(results), "budget", "simulate", "--strategy",
+                 "asha:keep=1,eta=100", "--slots", "2", "--json"]) == 0
+    (s,) = json.loads(capsys.readouterr().out)["strategies"]
+    rep = s["replicates"][0]
+    assert rep["ranking"] == [e["dataset"] for e in live["entries"]]
+    assert [(r["iteration"], r["k"], r["stopped"]) for r in rep["rungs"]] == \
+        [(r["iteration"], r["k"], r["stopped"]) for r in live["rungs"]]
+    assert dict(rep["budget"], strategy="asha") == live["budget"] and rep["makespan"] == 6
+
+
 def halved_tau(halved: dict, full: dict) -> float:
     from scipy.stats import kendalltau
     ref = [e["dataset"] for e in full["entries"]]

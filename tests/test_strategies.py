@@ -12,8 +12,8 @@ from scipy.stats import kendalltau
 
 from orchestrator.cli import main
 from orchestrator.results.curves import COLUMNS, CurveSet, Standing, curves_frame, read_curves
-from orchestrator.results.strategies import (Extrapolate, Full, Halving, Hyperband, TopK, parse_strategy, power_law_final,
-                                            replay, simulate)
+from orchestrator.results.strategies import (Asha, Extrapolate, Full, Halving, Hyperband, TopK, full_makespan,
+                                            parse_strategy, power_law_final, replay, simulate)
 from stereo.errors import StereoError
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -130,6 +130,47 @@ def test_hyperband_brackets_hedge_against_the_first_rung():
     assert s["replicates"][0]["ranking"] == FULL and s["compute_fraction"]["mean"] == (3 * 100 + 3 * 30) * 2 / 1200
 
 
+def test_asha_on_two_slots_promotes_as_datasets_finish_and_its_make_span_is_counted_by_hand():
+    a = Asha(eta=2, keep=2, rungs=(0.1, 0.3))
+    out = replay(a, _curves(), slots=2)
+    # segments take 10, 20 and 70 iterations. t=0 A, B start; t=10 both at rung 10: top floor(2/2) = 1 -> A goes on
+    # (to 30 at t=30), C starts; t=20 C: A still the only one; D starts; t=30 A at 30 (alone: floor(1/2) = 0),
+    # D at 10: top 2 of 4 -> B on (t=50), E starts (t=40); t=40 F starts; t=50 B at 30: top 1 of 2 -> A on
+    # (t=120); every dataset is through rung 10 (closed): K = max(2, ceil(6/2)) = 3 -> C on (t=70); t=70 rung 30
+    # closed: K = max(2, ceil(3/2)) = 2 -> B on (t=140). The same datasets as plain halving stops.
+    assert out.reached == {"A": 100, "B": 100, "C": 30, "D": 10, "E": 10, "F": 10}
+    assert [(st["iteration"], st["k"], st["stopped"]) for st in out.steps] == [(10, 3, ["D", "E", "F"]),
+                                                                             (30, 2, ["C"])]
+    assert out.makespan == 140
+    plain = Halving(eta=2, keep=2, rungs=(0.1, 0.3), confidence=False)
+    # synchronous on 2 slots: 6 x 10 -> 30; A, B, C x 20 -> 70; A, B x 70 -> 140
+    assert replay(plain, _curves(), slots=2).makespan == 140
+    # on 3 slots halving waits less (20 + 20 + 70 = 110) and ASHA's early floor(n/eta) holds A back: 120
+    assert replay(plain, _curves(), slots=3).makespan == 110 and replay(a, _curves(), slots=3).makespan == 120
+    assert replay(Full(), _curves(), slots=2).makespan == 300 == full_makespan(6, 100, 2)
+    # Hyperband on 2 slots: bracket 0 as halving (140); bracket 1 trains D, E, F from 10 to 30 (2 rounds of 20:
+    # 180) and E from 30 to 100 (250); A, B, C are already there
+    assert replay(Hyperband(eta=2, keep=2, rungs=(0.1, 0.3)), _curves(), slots=2).makespan == 250
+    (s,) = simulate([("asha:eta=2,keep=2", a)], [_curves()], slots=2)["strategies"]
+    rep = s["replicates"][0]
+    assert rep["budget"]["iterations_spent"] == (100 + 100 + 30 + 3 * 10) * 2
+    assert rep["makespan"] == 140 and rep["makespan_fraction"] == 140 / 300
+    assert rep["ranking"] == ["A", "B", "C", "D", "F", "E"]
+
+
+def test_asha_promotes_an_early_finisher_that_synchronous_halving_would_stop():
+    c = _curves()
+    c.datasets = ["D", "F", "A", "B", "C", "E"]       # the mediocre D and F start first
+    out = replay(Asha(eta=2, keep=2, rungs=(0.1, 0.3)), c, slots=2)
+    # t=10: D best of {D, F} -> on to 30 although 4th of 6 at rung 10; later A, B (and C once rung 10 closes)
+    # follow; rung 30 closes with A 3, B 4, C 5, D 6 -> A (on at t=40), B (on at t=100, ends at 170)
+    assert out.reached == {"D": 30, "F": 10, "A": 100, "B": 100, "C": 30, "E": 10}
+    assert [(st["iteration"], st["k"], st["stopped"]) for st in out.steps] == [(10, 4, ["F", "E"]),
+                                                                             (30, 2, ["D", "C"])]
+    assert out.makespan == 170
+    assert replay(Halving(eta=2, keep=2, rungs=(0.1, 0.3), confidence=False), c).reached["D"] == 10
+
+
 def test_default_rungs_are_the_recorded_fractions():
     assert _curves().fractions() == [0.1, 0.3]
     assert Halving().fractions(_curves().fractions()) == [0.1, 0.3]
@@ -166,6 +207,9 @@ def test_parse_strategy_reads_every_parameter():
     assert parse_strategy("topk:k=2,f=0.25") == TopK(k=2, f=0.25) and parse_strategy("full") == Full()
     assert parse_strategy("hyperband:eta=2,confidence=yes") == Hyperband(eta=2.0, confidence=True)
     assert parse_strategy("extrapolate:min_points=3,keep=2") == Extrapolate(min_points=3, keep=2)
+    assert parse_strategy("asha:eta=2,keep=1,rungs=0.1/0.3") == Asha(eta=2.0, keep=1, rungs=(0.1, 0.3))
+    with pytest.raises(StereoError, match=r"unknown parameter\(s\) confidence \(asha takes: eta, keep, rungs\)"):
+        parse_strategy("asha:confidence=no")
 
 
 def test_budget_simulate_on_a_file_prints_json_and_refuses_bad_input(tmp_path, capsys):
@@ -179,6 +223,12 @@ def test_budget_simulate_on_a_file_prints_json_and_refuses_bad_input(tmp_path, c
     result = json.loads(capsys.readouterr().out)
     assert [s["compute_fraction"]["mean"] for s in result["strategies"]] == [660 / 1200, 520 / 1200]
     assert result["strategies"][1]["replicates"][0]["ranking"] == ["A", "B", "C", "D", "F", "E"]
+    assert main(["budget", "simulate", "--curves", str(path), "--strategy", "asha:eta=2,keep=2", "--slots", "2",
+                 "--json"]) == 0
+    (a,) = json.loads(capsys.readouterr().out)["strategies"]
+    assert a["makespan"]["mean"] == 140 and a["makespan_fraction"]["mean"] == 140 / 300
+    assert main(["budget", "simulate", "--curves", str(path), "--slots", "0"]) == 2
+    assert "--slots must be >= 1" in capsys.readouterr().err
     assert main(["budget", "simulate", "--curves", str(path), "--strategy", "halving:kep=2"]) == 2
     assert "unknown parameter(s) kep" in capsys.readouterr().err
     frame = curves_frame([_curves()])

@@ -42,10 +42,10 @@ def open_existing(config) -> tuple[object | None, str | None]:
 
 
 def rank_plan(config, args):
-    """The plan `rank` would run (halving plans its rungs too: an upper bound of what it trains)."""
+    """The plan `rank` would run (halving and asha plan their rungs too: an upper bound of what they train)."""
     from orchestrator.planning.plan import plan_rank
     fractions = ()
-    if getattr(args, "budget", "full") == "halving":
+    if getattr(args, "budget", "full") in ("halving", "asha"):
         from orchestrator.results import budget
         fractions = budget.rungs(config, args.eta)
     return plan_rank(config, fractions, dry_run=True)

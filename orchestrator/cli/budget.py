@@ -9,7 +9,7 @@ from orchestrator.cli.common import emit_json
 from stereo.errors import StereoError
 
 EPILOG = """\
-Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no, extrapolate, hyperband):
+Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=no, extrapolate, hyperband, asha):
   full                          every fine-tune to the end
   topk:k=3,f=0.1                all to fraction f (default: the smallest recorded), then the k best to the end
   halving:eta=3,keep=3          successive halving as `rank --budget halving` runs it (confidence=yes: stop only
@@ -20,6 +20,14 @@ Strategies (repeat --strategy; default: full, topk, halving, halving:confidence=
                                 so far predicts (min_points=2: no decision before two points)
   hyperband:eta=3,keep=3        a plain halving bracket starting at each rung (confidence=yes for the rule);
                                 each dataset ends at the furthest point a bracket took it to
+  asha:eta=3,keep=3             asynchronous successive halving: a dataset that finished a rung goes on at once
+                                if it is in the top floor(n/eta) of the n that finished the rung so far (once no
+                                more can reach the rung: the top max(keep, ceil(n/eta))); no slot waits for a rung
+
+Make-span (--slots N, default 1): the schedule of each strategy on N slots, a segment taking time equal to its
+iterations (evaluations, start-up and queue waits not counted): synchronous strategies wait at each rung for every
+dataset they run there; asha fills a free slot at once. Printed as the share of the full ranking's make-span on
+the same N slots ("span"); the JSON adds it in iterations ("makespan").
 
 Curves: the experiment's own (the store of --config / --results), or --curves FILE in the format of
 `orchestrate export --curves [--per-image]` (per-image lines let the confidence rule resample images).
@@ -47,11 +55,13 @@ def register(subparsers) -> None:
     s.add_argument("--strategy", action="append", default=[], metavar="S",
                    help="NAME[:key=value,...] (repeatable; see below)")
     s.add_argument("--top", type=int, default=3, metavar="K", help="the k of top-k recall (default 3)")
+    s.add_argument("--slots", type=int, default=1, metavar="N",
+                   help="slots (GPUs) the make-span is simulated on (default 1)")
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     s.set_defaults(func=run)
 
 
-DEFAULT = ("full", "topk", "halving", "halving:confidence=no", "extrapolate", "hyperband")
+DEFAULT = ("full", "topk", "halving", "halving:confidence=no", "extrapolate", "hyperband", "asha")
 
 
 def load_curve_sets(args):
@@ -81,13 +91,15 @@ def run(args) -> int:
     from orchestrator.results.strategies import parse_strategy, simulate
     if args.top < 1:
         raise StereoError(f"--top must be >= 1 (got {args.top})")
+    if args.slots < 1:
+        raise StereoError(f"--slots must be >= 1 (got {args.slots})")
     specs = args.strategy or list(DEFAULT)
     strategies = [(spec, parse_strategy(spec)) for spec in specs]     # bad names and parameters: before reading
     sets, source = load_curve_sets(args)
     if not any(c.fractions() for c in sets) and any(s.name != "full" for _, s in strategies):
         raise StereoError(f"{source}: the curves have no point below the full schedule, so no strategy can stop "
                           f"early: record them with `evaluation.at` fractions below 1")
-    result = simulate(strategies, sets, top=args.top)
+    result = simulate(strategies, sets, top=args.top, slots=args.slots)
     result = {"curves": str(source), "experiment": sets[0].experiment, "model": sets[0].model,
               "iters": sets[0].iters, "batch": sets[0].batch, **result}
     if args.json:
@@ -114,12 +126,20 @@ def print_simulation(result: dict, stream=None) -> None:
           f"{result['iters']:,} iterations x batch {result['batch']}; fidelity against the full ranking "
           f"({result['reference']})", file=stream)
     k = result["top_k"]
-    print(f"{'strategy':<28}{'compute':>9}{'tau':>8}{f'top-{k}':>8}{'regret':>9}  ranking (replicate "
-          f"{result['replicates'][0]})", file=stream)
+    ceiling = result.get("noise_ceiling")
+    if ceiling:
+        print(f"noise ceiling (each replicate's full ranking against the others'): tau "
+              f"{_figure(ceiling['kendall_tau'])}, top-{k} {_figure(ceiling['top_k_recall'])}", file=stream)
+    else:
+        print("noise ceiling: unknown (one replicate; record `replicates: N` >= 2 to measure it)", file=stream)
+    print(f"{'strategy':<28}{'compute':>9}{'span':>6}{'tau':>8}{f'top-{k}':>8}{'regret':>9}  ranking (replicate "
+          f"{result['replicates'][0]}); span: make-span on {result.get('slots', 1)} slot(s) / full's", file=stream)
     for s in result["strategies"]:
         first = s["replicates"][0]
         stopped = {d: n for d, n in first["reached"].items() if n < result["iters"]}
         order = " > ".join(f"{d}@{stopped[d]}" if d in stopped else d for d in first["ranking"])
-        print(f"{s['strategy']:<28}{_figure(s['compute_fraction'], percent=True):>9}"
+        span = s.get("makespan_fraction") or {"mean": None}
+        span = "-" if span["mean"] is None else f"{100 * span['mean']:.0f}%"
+        print(f"{s['strategy']:<28}{_figure(s['compute_fraction'], percent=True):>9}{span:>6}"
               f"{_figure(s['kendall_tau']):>8}{_figure(s['top_k_recall']):>8}{_figure(s['regret'], 3):>9}  {order}",
               file=stream)

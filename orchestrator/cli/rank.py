@@ -30,17 +30,23 @@ def register(subparsers) -> None:
                     "in the store are reused: a second run costs nothing. Exit 0: all done; 1: some node failed "
                     "(the rest is stored); 2: bad configuration (nothing started).")
     add_run_arguments(p)
-    p.add_argument("--budget", choices=("full", "halving"), default="full",
+    p.add_argument("--budget", choices=("full", "halving", "asha"), default="full",
                    help="full (default): every fine-tune runs its whole schedule; halving: pause every fine-tune "
                         "at the rungs (evaluation.at fractions below 1, else 1/eta^2 and 1/eta), stop the datasets "
                         "whose mean is confidently (95 %% bootstrap over the benchmark images) worse than the "
-                        "K-th best, and train only the rest further; `--budget full` later continues them")
+                        "K-th best, and train only the rest further; asha: asynchronous successive halving on "
+                        "the same rungs (a dataset goes on as soon as it is in the top 1/eta of those that "
+                        "finished its rung, in the order a schedule on --slots slots finishes them; the code "
+                        "`budget simulate --strategy asha` replays); `--budget full` later continues them")
     p.add_argument("--eta", type=float, default=3.0,
                    help="halving's reduction factor: K = max(--keep, ceil(datasets still running / eta)) and the "
                         "default rungs 1/eta^2, 1/eta (default 3)")
     p.add_argument("--keep", type=int, default=3, metavar="K",
                    help="halving never stops a dataset that may be among the best K (default 3); also the k of "
                         "the top-k agreement with the full ranking")
+    p.add_argument("--slots", type=int, default=None, metavar="N",
+                   help="asha: the slots of the schedule whose finishing order decides the promotions (default: "
+                        "executor.slots, else 1); `budget simulate --slots N` replays the same decisions")
     p.set_defaults(func=run)
 
 
@@ -67,11 +73,16 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     from orchestrator.planning.plan import plan_rank
     from orchestrator.results import budget
     from orchestrator.results.current import ranked_nodes, ranking_basis
-    if getattr(args, "budget", "full") == "halving":
+    if getattr(args, "budget", "full") in ("halving", "asha"):
         planned = plan_rank(config, budget.rungs(config, args.eta))
-        code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
-                                           seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
-                                           display=not args.quiet)
+        if args.budget == "asha":
+            code, outcome = budget.run_asha(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
+                                            slots=args.slots or config.executor.slots or 1,
+                                            retry_failed=args.retry_failed, rerun=args.rerun, display=not args.quiet)
+        else:
+            code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
+                                               seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
+                                               display=not args.quiet)
         planner, base = planned[0], planned[2]
         # the basis names each dataset's fine-tune (a stopped one's entry names the segment it reached), so
         # `mix` builds on a halving ranking as on a full one
@@ -187,10 +198,10 @@ def run(args) -> int:
     from orchestrator.planning.plan import plan_rank
     from orchestrator.running.session import open_store, register_experiment
     config = load_config(args)
-    if args.budget == "halving" and (args.eta <= 1 or args.keep < 1):
+    if args.budget in ("halving", "asha") and (args.eta <= 1 or args.keep < 1 or (args.slots or 1) < 1):
         from orchestrator.config import ConfigError
-        raise ConfigError(f"--budget halving needs --eta > 1 and --keep >= 1 "
-                          f"(got --eta {args.eta}, --keep {args.keep})")
+        raise ConfigError(f"--budget {args.budget} needs --eta > 1, --keep >= 1 and --slots >= 1 "
+                          f"(got --eta {args.eta}, --keep {args.keep}, --slots {args.slots})")
     if args.dry_run:
         from orchestrator.cli import _dryrun
         return _dryrun.run(args, config, "rank")

@@ -20,13 +20,13 @@ from orchestrator.planning.segments import evaluations_of, segment_key, subplan
 from orchestrator.results.curves import Standing, read_standing, stored_fractions  # noqa: F401 (the budget's own)
 from orchestrator.results.ranking import rank
 from orchestrator.results.stored import measured_candidates
-from orchestrator.results.strategies import (Halving, budget_figures, budget_ranking, drive,  # noqa: F401
+from orchestrator.results.strategies import (Asha, Halving, budget_figures, budget_ranking, drive,  # noqa: F401
                                              fidelity, halving_fractions, halving_step, keep_count)
 from orchestrator.running.scheduler import execute, summarize
 from orchestrator.running.states import reset_nodes
 from orchestrator.stats import kendall_tau  # noqa: F401  (budget's callers read it here)
 
-STRATEGIES = ("full", "halving")
+STRATEGIES = ("full", "halving", "asha")
 
 
 def rungs(config, eta: float) -> list[float]:
@@ -57,8 +57,18 @@ def run_halving(config, store, experiment_id: int, planned, *, keep: int = 3, et
                         display=display, executor=executor, top=keep)
 
 
+def run_asha(config, store, experiment_id: int, planned, *, keep: int = 3, eta: float = 3.0, slots: int = 1,
+             retry_failed: bool = False, rerun=(), display: bool = True, executor=None) -> tuple[int, dict]:
+    """Asynchronous successive halving over the rank plan (planned with the rungs' fractions): `strategies.Asha`
+    driven by `strategies.drive_async` on `slots` slots, the code `budget simulate --strategy asha --slots N`
+    replays. The segments running side by side in its schedule are trained in one `execute`."""
+    strategy = Asha(eta=eta, keep=keep, rungs=tuple(rungs(config, eta)))
+    return run_strategy(config, store, experiment_id, planned, strategy, retry_failed=retry_failed, rerun=rerun,
+                        display=display, executor=executor, top=keep, slots=slots)
+
+
 def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_failed: bool = False, rerun=(),
-                 display: bool = True, executor=None, top: int = 3) -> tuple[int, dict]:
+                 display: bool = True, executor=None, top: int = 3, slots: int = 1) -> tuple[int, dict]:
     """`strategy` run live: each observation trains the alive datasets' segments to the iteration (through the
     scheduler), evaluates them and reads their standings from the store."""
     planner, plan, base, singles = planned
@@ -90,7 +100,8 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
         code = max(code, report.exit_code)
         return [read_standing(store, config, by_name[name], trained_key(name, n), n, iters) for name in names]
 
-    outcome = drive(strategy, [ds.name for ds in config.train], iters, benchmarks, observe, config.evaluation.at)
+    outcome = drive(strategy, [ds.name for ds in config.train], iters, benchmarks, observe, config.evaluation.at,
+                    slots=slots)
     if display:
         for step in outcome.steps:
             if step["stopped"]:
@@ -101,4 +112,5 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
     reference = full_order(store, config, planner, singles)
     return code, {"entries": entries, "failures": failures,
                   "budget": budget_figures(strategy.name, outcome.reached, iters, batch), "rungs": outcome.steps,
+                  "makespan": {"iterations": outcome.makespan, "slots": outcome.slots},
                   "fidelity": fidelity([e["dataset"] for e in entries], reference, top) if reference else None}

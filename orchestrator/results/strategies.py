@@ -21,6 +21,15 @@ Strategies:
   slow starter that halving drops; no decision until every alive dataset has `min_points` points.
 - `hyperband` (eta, keep, rungs, confidence=no, ...): a halving bracket starting at each rung; each dataset ends at
   the furthest point any bracket took it to (replay only for now: the live run drives one bracket after another).
+- `asha` (eta, keep, rungs): asynchronous successive halving (`drive_async`): no slot waits for a rung to fill;
+  a dataset that finished a rung is promoted as soon as it is in the top floor(n / eta) of the n datasets that
+  have finished that rung so far; once no further dataset can reach the rung, the synchronous rule's
+  K = max(keep, ceil(n / eta)) promotes the rest of the top. Its decisions depend on the order in which datasets
+  finish, which `drive_async` takes from a schedule on `slots` slots where a segment's time is its iterations.
+Make-span: `drive` and `drive_async` also schedule what they train on `slots` slots, a segment taking time equal
+to its iterations (an idealisation: evaluation, start-up and queue waits are not counted): a synchronous strategy
+waits at each rung for every dataset it runs there (its segments placed longest first, each on the slot free
+earliest); ASHA fills a free slot at once. `Outcome.makespan` is in iterations (of one fine-tune's schedule).
 Compute is iterations × batch summed over the fine-tunes, against every fine-tune's full schedule. A dataset
 stopped early ranks below every dataset that ran further (`budget_ranking`).
 """
@@ -222,13 +231,38 @@ class Hyperband:
                         level=self.level, n_boot=self.n_boot, seed=self.seed) for b in range(len(fractions))]
 
 
-STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving, "extrapolate": Extrapolate, "hyperband": Hyperband}
+@dataclass
+class Asha:
+    """Asynchronous successive halving (Li et al., MLSys 2020) over a fixed set of datasets, driven by
+    `drive_async` (see the module docstring): `promotable(n, closed)` is how many of the n datasets that finished
+    a rung may go on from it."""
+
+    eta: float = 3.0
+    keep: int = 3
+    rungs: tuple[float, ...] | None = None
+    name = "asha"
+
+    def fractions(self, recorded: Sequence[float]) -> list[float]:
+        return list(self.rungs) if self.rungs else halving_fractions(recorded, self.eta)
+
+    def keep_at(self, alive: int) -> int:
+        return keep_count(alive, self.keep, self.eta)
+
+    def promotable(self, n: int, closed: bool) -> int:
+        """While datasets may still reach the rung: floor(n / eta) (ASHA's rule); once none can: the synchronous
+        K = max(keep, ceil(n / eta)), so that no fewer go on than synchronous halving would let."""
+        return min(n, keep_count(n, self.keep, self.eta)) if closed else int(math.floor(n / self.eta + 1e-9))
+
+
+STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving, "extrapolate": Extrapolate, "hyperband": Hyperband,
+              "asha": Asha}
 _PARAMS = {"full": {}, "topk": {"k": int, "f": float},
            "halving": {"eta": float, "keep": int, "rungs": "fractions", "confidence": "bool", "level": float,
                        "n_boot": int, "seed": int},
            "extrapolate": {"eta": float, "keep": int, "rungs": "fractions", "min_points": int},
            "hyperband": {"eta": float, "keep": int, "rungs": "fractions", "confidence": "bool", "level": float,
-                         "n_boot": int, "seed": int}}
+                         "n_boot": int, "seed": int},
+           "asha": {"eta": float, "keep": int, "rungs": "fractions"}}
 
 
 def parse_strategy(text: str):
@@ -270,12 +304,12 @@ def parse_strategy(text: str):
 
 def _check(strategy, text: str) -> None:
     bad = []
-    if isinstance(strategy, Extrapolate):
+    if isinstance(strategy, (Extrapolate, Asha)):
         if strategy.eta <= 1:
             bad.append("eta must be > 1")
         if strategy.keep < 1:
             bad.append("keep must be >= 1")
-        if strategy.min_points < 1:
+        if getattr(strategy, "min_points", 1) < 1:
             bad.append("min_points must be >= 1")
         if strategy.rungs and not all(0 < f < 1 for f in strategy.rungs):
             bad.append("rungs must be fractions in (0, 1)")
@@ -301,34 +335,64 @@ def _check(strategy, text: str) -> None:
 
 @dataclass
 class Outcome:
-    """What a strategy did: the final standing of each dataset (where it stopped), the rung decisions."""
+    """What a strategy did: the final standing of each dataset (where it stopped), the rung decisions, and the
+    make-span of its schedule on the slots it was driven with (in iterations)."""
 
     strategy: str
     final: list[Standing]
     steps: list[dict] = field(default_factory=list)
+    makespan: float = 0.0
+    slots: int = 1
 
     @property
     def reached(self) -> dict[str, int]:
         return {s.dataset: s.iteration for s in self.final}
 
 
+class _Clock:
+    """The schedule of a synchronous strategy: each `batch` of segments starts when the previous one ended (the
+    rung's barrier), placed longest first on the slot free earliest; a segment resumes from the furthest point
+    its dataset was trained to (Hyperband's brackets share segments), so it takes n - trained iterations."""
+
+    def __init__(self, slots: int):
+        self.slots, self.time, self.trained = max(1, int(slots)), 0.0, {}
+
+    def batch(self, n: int, names: Sequence[str]) -> None:
+        lengths = sorted((max(0, n - self.trained.get(d, 0)) for d in names), reverse=True)
+        free = [self.time] * self.slots
+        for length in lengths:
+            i = free.index(min(free))
+            free[i] += length
+        self.time = max([self.time] + free)
+        for d in names:
+            self.trained[d] = max(self.trained.get(d, 0), n)
+
+
 def drive(strategy, datasets: Sequence[str], iters: int, benchmarks: Sequence[str],
-          observe: Callable[[int, list[str]], list[Standing]], recorded: Sequence[float] = ()) -> Outcome:
+          observe: Callable[[int, list[str]], list[Standing]], recorded: Sequence[float] = (), *,
+          slots: int = 1, _clock: _Clock | None = None) -> Outcome:
     """Run `strategy` over `datasets` (see the module docstring). A standing with an `error` (its training or
     evaluation failed) ends that dataset where it is. `recorded`: the fractions evaluated (configured). A strategy
-    with `brackets` (Hyperband) is driven bracket by bracket; each dataset ends at its furthest point."""
+    with `brackets` (Hyperband) is driven bracket by bracket; each dataset ends at its furthest point. An
+    asynchronous one (with `promotable`: ASHA) is driven by `drive_async`. `slots`: for the make-span."""
+    if hasattr(strategy, "promotable"):
+        return drive_async(strategy, datasets, iters, benchmarks, observe, recorded, slots=slots)
+    clock = _clock or _Clock(slots)
     if hasattr(strategy, "brackets"):
-        outcomes = [drive(b, datasets, iters, benchmarks, observe, recorded) for b in strategy.brackets(recorded)]
+        outcomes = [drive(b, datasets, iters, benchmarks, observe, recorded, _clock=clock)
+                    for b in strategy.brackets(recorded)]
         furthest = {d: max((o.final[i] for o in outcomes), key=lambda s: s.iteration)
                     for i, d in enumerate(datasets)}
         steps = [dict(step, bracket=b) for b, o in enumerate(outcomes) for step in o.steps]
-        return Outcome(strategy=strategy.name, final=[furthest[d] for d in datasets], steps=steps)
+        return Outcome(strategy=strategy.name, final=[furthest[d] for d in datasets], steps=steps,
+                       makespan=clock.time, slots=clock.slots)
     alive = list(datasets)
     final: dict[str, Standing] = {}
     history: dict[str, list[Standing]] = {}
     steps = []
     for n in segment_iterations(strategy.fractions(recorded), iters):
         standings = observe(n, list(alive))
+        clock.batch(n, alive)
         broken = {s.dataset for s in standings if s.error}
         stopped = strategy.stop([s for s in standings if not s.error], benchmarks, history)
         for s in standings:
@@ -343,7 +407,98 @@ def drive(strategy, datasets: Sequence[str], iters: int, benchmarks: Sequence[st
     if alive:
         for s in observe(iters, list(alive)):
             final[s.dataset] = s
-    return Outcome(strategy=strategy.name, final=[final[d] for d in datasets], steps=steps)
+        clock.batch(iters, alive)
+    return Outcome(strategy=strategy.name, final=[final[d] for d in datasets], steps=steps, makespan=clock.time,
+                   slots=clock.slots)
+
+
+def drive_async(strategy, datasets: Sequence[str], iters: int, benchmarks: Sequence[str],
+                observe: Callable[[int, list[str]], list[Standing]], recorded: Sequence[float] = (), *,
+                slots: int = 1) -> Outcome:
+    """ASHA's walk: `slots` slots, each running one segment at a time (a dataset from one rung to the next, taking
+    its iterations as time). Whenever slots are free (after every dataset finishing at that moment is recorded),
+    each takes the best promotable dataset of the highest rung that has one (`strategy.promotable`), else starts
+    the next dataset (in `datasets` order) at the first rung, else idles. A rung is closed when every dataset has
+    started and none is running at or below it and no rung below it has one left to promote.
+
+    The decisions depend only on the standings of the segments finished before them, so `observe` may be asked
+    early: when a result is needed, every running segment not yet observed is observed with it (grouped by
+    iteration), which lets a live run train them side by side."""
+    levels = segment_iterations(strategy.fractions(recorded), iters) + [int(iters)]
+    top = len(levels) - 1
+    slots = max(1, int(slots))
+    order = list(datasets)
+    done: dict[str, dict[int, Standing]] = {d: {} for d in order}
+    promoted: set[tuple[str, int]] = set()
+    broken: set[str] = set()
+    known: dict[tuple[str, int], Standing] = {}
+    running: list[tuple[float, int, str, int]] = []          # (finish, sequence, dataset, rung)
+    state = {"started": 0, "seq": 0}
+    t = 0.0
+
+    def finished(r: int) -> list[Standing]:
+        return _scored([done[d][r] for d in order if r in done[d] and not done[d][r].error], benchmarks)
+
+    def closed(r: int) -> bool:
+        if state["started"] < len(order) or any(rr <= r for *_, rr in running):
+            return False
+        return all(closed(q) and not candidates(q) for q in range(r))
+
+    def candidates(r: int) -> list[str]:
+        if r >= top:
+            return []
+        ranked = finished(r)
+        k = strategy.promotable(len(ranked), closed(r))
+        return [s.dataset for s in ranked[:k] if (s.dataset, r) not in promoted]
+
+    def start(d: str, r: int) -> None:
+        length = levels[r] - (levels[r - 1] if r else 0)
+        running.append((t + length, state["seq"], d, r))
+        state["seq"] += 1
+
+    while True:
+        while len(running) < slots:
+            job = None
+            for r in reversed(range(top)):
+                c = candidates(r)
+                if c:
+                    promoted.add((c[0], r))
+                    job = (c[0], r + 1)
+                    break
+            if job is None and state["started"] < len(order):
+                job = (order[state["started"]], 0)
+                state["started"] += 1
+            if job is None:
+                break
+            start(*job)
+        if not running:
+            break
+        running.sort()
+        t = running[0][0]
+        now = [j for j in running if j[0] == t]
+        running = [j for j in running if j[0] != t]
+        pending = [(d, r) for *_, d, r in now + running if (d, r) not in known]
+        if any((d, r) not in known for *_, d, r in now):
+            for n in sorted({levels[r] for _, r in pending}):
+                names = [d for d, r in pending if levels[r] == n]
+                for s in observe(n, names):
+                    known[(s.dataset, levels.index(n))] = s
+        for *_, d, r in now:
+            done[d][r] = known[(d, r)]
+            if done[d][r].error:
+                broken.add(d)
+    steps = []
+    for r in range(top):
+        reached = [d for d in order if r in done[d]]
+        if not reached:
+            continue
+        failed = sorted(d for d in reached if done[d][r].error)
+        went_on = [d for d in reached if (d, r) in promoted]
+        steps.append({"iteration": levels[r], "fraction": levels[r] / iters, "alive": reached,
+                      "k": len(went_on), "stopped": [d for d in reached if d not in went_on and d not in failed],
+                      "failed": failed})
+    final = [done[d][max(done[d])] for d in order]
+    return Outcome(strategy=strategy.name, final=final, steps=steps, makespan=t, slots=slots)
 
 
 def budget_ranking(standings: Sequence[Standing], benchmarks: Sequence[str]) -> tuple[list[dict], list[dict]]:
@@ -380,11 +535,12 @@ def fidelity(order: Sequence[str], reference: Sequence[str], k: int) -> dict:
 
 # ------------------------------------------------------------------------------------------------ replay
 
-def replay(strategy, curves: CurveSet) -> Outcome:
+def replay(strategy, curves: CurveSet, slots: int = 1) -> Outcome:
     """`strategy` driven on recorded curves: each observation is the recorded point (never trains)."""
     def observe(n: int, names: list[str]) -> list[Standing]:
         return [curves.at(d, n) for d in names]
-    return drive(strategy, curves.datasets, curves.iters, curves.benchmarks, observe, curves.fractions())
+    return drive(strategy, curves.datasets, curves.iters, curves.benchmarks, observe, curves.fractions(),
+                 slots=slots)
 
 
 def _interval(values: list[float]) -> dict:
@@ -410,16 +566,45 @@ def reference_means(curve_sets: Sequence[CurveSet], replicate: int) -> tuple[dic
     return {d: float(np.mean(v)) for d, v in out.items()}, kind
 
 
-def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[CurveSet], *, top: int = 3) -> dict:
-    """Replay every strategy on every replicate; per strategy its compute, ranking (per replicate) and fidelity
-    against the full ranking (Kendall's tau, top-`top` recall, regret), as mean and 95 % interval over
-    replicates."""
+def full_makespan(datasets: int, iters: int, slots: int) -> float:
+    """The full ranking's make-span on `slots` slots (every fine-tune whole, longest first): ceil(m / N) x iters."""
+    clock = _Clock(slots)
+    clock.batch(int(iters), [str(i) for i in range(int(datasets))])
+    return clock.time
+
+
+def noise_ceiling(curve_sets: Sequence[CurveSet], *, top: int = 3) -> dict | None:
+    """What a second full run agrees with, measured as every strategy's fidelity is: each replicate's full
+    ranking against the full ranking of the other replicates' mean final errors (Kendall's tau, top-`top`
+    recall; mean and 95 % interval over replicates). None with fewer than two replicates."""
+    if len({c.replicate for c in curve_sets}) < 2:
+        return None
+    taus, recalls = [], []
+    for c in curve_sets:
+        ref_means, _ = reference_means(curve_sets, c.replicate)
+        reference = sorted(ref_means, key=lambda d: (ref_means[d], d))
+        own = {s.dataset: s.mean(c.benchmarks) for s in c.final()}
+        order = sorted((d for d in own if own[d] is not None), key=lambda d: (own[d], d))
+        k = min(top, len(reference))
+        taus.append(kendall_tau(order, reference))
+        recalls.append(len(set(order[:k]) & set(reference[:k])) / k if k else None)
+    return {"kendall_tau": _interval(taus), "top_k_recall": _interval(recalls), "source": "replicate curves",
+            "replicates": len(taus)}
+
+
+def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[CurveSet], *, top: int = 3,
+             slots: int = 1) -> dict:
+    """Replay every strategy on every replicate; per strategy its compute, its make-span on `slots` slots (in
+    iterations and against the full ranking's), ranking (per replicate) and fidelity against the full ranking
+    (Kendall's tau, top-`top` recall, regret), as mean and 95 % interval over replicates; and the noise ceiling
+    (`noise_ceiling`) where there are several replicates."""
     out = []
     kinds = set()
     for spec, strategy in strategies:
         per = []
         for c in curve_sets:
-            outcome = replay(strategy, c)
+            outcome = replay(strategy, c, slots=slots)
+            span_full = full_makespan(len(c.datasets), c.iters, slots)
             entries, failures = budget_ranking(outcome.final, c.benchmarks)
             order = [e["dataset"] for e in entries]
             ref_means, kind = reference_means(curve_sets, c.replicate)
@@ -430,6 +615,7 @@ def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[Curv
             per.append({"replicate": c.replicate, "ranking": order, "failed": [f["dataset"] for f in failures],
                         "reached": outcome.reached, "rungs": outcome.steps,
                         "budget": budget_figures(spec, outcome.reached, c.iters, c.batch),
+                        "makespan": outcome.makespan, "makespan_fraction": outcome.makespan / span_full,
                         "kendall_tau": kendall_tau(order, reference),
                         "top_k_recall": len(set(order[:k]) & set(reference[:k])) / k if k else None,
                         "regret": (ref_means[order[0]] - best) if order and order[0] in ref_means else None})
@@ -437,9 +623,12 @@ def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[Curv
                     "compute_fraction": _interval([p["budget"]["fraction"] for p in per]),
                     "kendall_tau": _interval([p["kendall_tau"] for p in per]),
                     "top_k_recall": _interval([p["top_k_recall"] for p in per]),
-                    "regret": _interval([p["regret"] for p in per]), "replicates": per})
-    return {"top_k": top, "replicates": sorted({c.replicate for c in curve_sets}),
-            "reference": " / ".join(sorted(kinds)), "strategies": out}
+                    "regret": _interval([p["regret"] for p in per]),
+                    "makespan": _interval([p["makespan"] for p in per]),
+                    "makespan_fraction": _interval([p["makespan_fraction"] for p in per]), "replicates": per})
+    return {"top_k": top, "slots": int(slots), "replicates": sorted({c.replicate for c in curve_sets}),
+            "reference": " / ".join(sorted(kinds)), "noise_ceiling": noise_ceiling(curve_sets, top=top),
+            "strategies": out}
 
 
 def _params(strategy) -> dict:
