@@ -191,6 +191,44 @@ def test_a_content_edit_rekeys_only_its_dependents(tmp_path):
     assert "finetune:BET" in changed and "mix:1" not in changed and "pretrain:SF" not in changed
 
 
+def test_backbone_weights_are_keyed_by_content_not_path(tmp_path, capsys):
+    """`model.args.backbone_weights`: copying or moving the file keeps every key; a one-byte edit (same size)
+    changes every training node's key and its evaluations'; a file that is not there is refused before planning
+    finishes (exit 2), and a dry run names it as missing."""
+    import shutil
+    from orchestrator_data import tiny_experiment
+    weights = tmp_path / "imagenet" / "mobilenetv2_100.pth"
+    weights.parent.mkdir()
+    weights.write_bytes(bytes(range(256)) * 1024)         # 256 KiB: more than `sample` mode would read
+
+    def keys(file: Path) -> dict[str, str]:
+        model = {"name": "lightstereo-s", "args": {"backbone_weights": str(file)}}
+        return _keys_by_name(tiny_experiment(tmp_path, name="weights", extra={"model": model}))
+
+    before = keys(weights)
+    copy = tmp_path / "elsewhere" / "copy.pth"
+    copy.parent.mkdir()
+    shutil.copyfile(weights, copy)
+    assert keys(copy) == before
+    moved = tmp_path / "moved.pth"
+    weights.rename(moved)
+    assert keys(moved) == before
+    data = bytearray(moved.read_bytes())
+    data[80_000] ^= 0x01              # between the first and the middle 64 KiB block: only a full hash sees it
+    moved.write_bytes(bytes(data))
+    after = keys(moved)
+    assert after.keys() == before.keys()
+    assert {name for name in before if after[name] != before[name]} == set(before)   # every node trains or evaluates
+    gone = tmp_path / "gone.pth"
+    path = tiny_experiment(tmp_path, name="weights",
+                           extra={"model": {"name": "lightstereo-s", "args": {"backbone_weights": str(gone)}}})
+    assert main(["--config", str(path), "rank", "--dry-run"]) == 0
+    capsys.readouterr()
+    assert main(["--config", str(path), "rank"]) == 2
+    err = capsys.readouterr().err
+    assert f"model.args.backbone_weights {gone} is not a file" in err and "Traceback" not in err
+
+
 def test_one_command_fingerprints_each_dataset_once(experiment, monkeypatch):
     """rank and mix plans of one configuration, with a benchmark that is the same files as a training set
     under another name: each distinct dataset is fingerprinted once."""

@@ -23,6 +23,7 @@ from orchestrator.planning.graph import (KINDS, MODEL_ROLES, TRAINING_KINDS, Pla
                                          content_key, critical_path)  # also named here (tests, older callers)
 from orchestrator.planning.segments import add_segments
 from stereo.errors import StereoError
+from stereo.model_files import INIT_ONLY_ARGS
 
 
 @functools.lru_cache(maxsize=1)
@@ -182,7 +183,7 @@ class Planner:
         seed = replicate_seed(cfg.seed, replicate)
         sched = cfg.schedule(schedule or kind)
         synths = [s for s in (self.synth_node(d) for d in datasets) if s is not None]
-        inputs = {"kind": kind, "model": self.model.to_spec(), "init": init.key if init else None,
+        inputs = {"kind": kind, "model": self.model_identity(), "init": init.key if init else None,
                   "datasets": [self.identity(d) for d in datasets], "schedule": schedule_identity(sched.to_spec()),
                   "seed": seed, "revision": cfg.revision}
         deps = ([init.key] if init else []) + [s.key for s in synths]
@@ -197,6 +198,29 @@ class Planner:
                         label=self._tag(label, " "),
                         datasets=[d.name for d in datasets], k=k, ranking_id=ranking_id,
                         cost=float(sched.iters) * sched.batch_size, gpus=cfg.executor.gpus)
+
+    def model_identity(self, need_files: bool = True) -> dict:
+        """The model's part of a node key: its spec, with each initial-weights file (`backbone_weights`,
+        `pretrained_backbone`) named by its content (every byte hashed, cached per machine like dataset files),
+        not its path: a moved or copied file keeps every key, an edited one changes them. A file that is not
+        there is refused (`need_files`, not in a dry run), else named as missing."""
+        spec = self.model.to_spec()
+        files = {k: v for k, v in spec["args"].items() if k in INIT_ONLY_ARGS and v}
+        if not files:
+            return spec
+        from stereo.datasets.filehash import hash_cache   # the package loads numpy: only when a file is named
+        args = dict(spec["args"])
+        for key, value in files.items():
+            path = Path(value)
+            if path.is_file():
+                args[key] = {"content": hash_cache().hashes([(path, path.stat())], "full")[0]}
+            elif need_files and not self.dry_run:
+                where = (f"models[{self.config.models.index(self.model)}].args.{key}" if self.config.multi_model
+                         else f"model.args.{key}")
+                raise ConfigError(f"{where} {value} is not a file", source=str(self.config.path), key=where)
+            else:
+                args[key] = f"missing:{value}"
+        return {**spec, "args": args}
 
     def tracking(self, name: str) -> dict:
         """The node's tracking settings (spec only, never its key): the MLflow run is named after the node."""
@@ -218,7 +242,7 @@ class Planner:
             if ckpt.is_file():
                 self._check_pretrain_checkpoint(ckpt)
             digest = file_digest(ckpt) if ckpt.is_file() else f"missing:{ckpt}"
-            inputs = {"kind": "pretrain", "model": self.model.to_spec(), "checkpoint": digest}
+            inputs = {"kind": "pretrain", "model": self.model_identity(need_files=False), "checkpoint": digest}
             # a partial load: what the file lacks is initialised under the seed (a strict load adds nothing)
             partial = {} if cfg.pretrain.strict else {"strict": False, "seed": cfg.seed}
             inputs.update(partial)

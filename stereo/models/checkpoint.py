@@ -26,15 +26,12 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
+from stereo.model_files import INIT_ONLY_ARGS
 from stereo.models.registry import canonical_name, create_model, is_import_path
 
 REQUIRED = ("model_name", "model_args", "model_state")
 LAYOUTS = ("stereo", "openstereo", "state_dict")
 DDP_PREFIX = "module."
-# model arguments that only choose initial weights (e.g. a local ImageNet backbone file): a model rebuilt to
-# receive a checkpoint's weights is built without them, so the file need not exist where the checkpoint is used
-# (`pretrained_backbone`: LightStereo's old name for `backbone_weights`)
-INIT_ONLY_ARGS = ("backbone_weights", "pretrained_backbone")
 SHOWN_KEYS = 5
 
 
