@@ -196,6 +196,37 @@ def test_a_live_asha_and_its_replay_agree(recorded, tmp_path, capsys):
     assert dict(rep["budget"], strategy="asha") == live["budget"] and rep["makespan"] == 6
 
 
+@pytest.mark.slow
+def test_the_report_shows_the_frontier_that_budget_simulate_prints(recorded, tmp_path, capsys):
+    path, results, _, _ = recorded
+    db = results / "experiments.db"
+    before = _digest(db)
+    capsys.readouterr()
+    assert main(["--config", str(path), "--results", str(results), "budget", "simulate", "--json"]) == 0
+    simulated = json.loads(capsys.readouterr().out)
+    assert simulated["noise_ceiling"] is None                    # one replicate
+    out = tmp_path / "report"
+    assert main(["--config", str(path), "--results", str(results), "report", "--format", "json",
+                 "--out", str(out)]) == 0
+    table = json.loads((out / "frontier.json").read_text())
+    assert table["columns"][:4] == ["Strategy", "Compute %", "Make-span %", "Kendall's τ"]
+    rows = {r["cells"][0]["text"]: [c.get("value") for c in r["cells"][1:]] for r in table["rows"]}
+    assert list(rows) == [s["strategy"] for s in simulated["strategies"]]       # no ceiling row: unknown
+    for s in simulated["strategies"]:
+        compute, span, tau, top, regret = rows[s["strategy"]]
+        assert compute == pytest.approx(100 * s["compute_fraction"]["mean"])
+        assert span == pytest.approx(100 * s["makespan_fraction"]["mean"])
+        assert tau == pytest.approx(s["kendall_tau"]["mean"]) and top == pytest.approx(s["top_k_recall"]["mean"])
+    assert any("Noise ceiling unknown" in n for n in table["notes"])
+    index = json.loads((out / "report.json").read_text())
+    assert "figures/frontier.png" in index["figures"] and (out / "figures" / "frontier.png").stat().st_size > 1000
+    assert main(["--config", str(path), "--results", str(results), "report", "--format", "html",
+                 "--out", str(tmp_path / "html")]) == 0
+    page = (tmp_path / "html" / "report.html").read_text()
+    assert "no noise ceiling: one seed replicate" in page and "(the frontier)" in page
+    assert _digest(db) == before                                 # the report's replay writes nothing
+
+
 def halved_tau(halved: dict, full: dict) -> float:
     from scipy.stats import kendalltau
     ref = [e["dataset"] for e in full["entries"]]
@@ -234,3 +265,11 @@ def test_seed_replicates_are_trained_exported_and_scored_against_each_other(tmp_
     from scipy.stats import kendalltau
     expected = kendalltau([order[1].index(x) for x in order[0]], range(3)).statistic
     assert [p["kendall_tau"] for p in s["replicates"]] == pytest.approx([expected, expected])
+    # two replicates: the noise ceiling is each one's full ranking against the other's (here: the same tau)
+    assert result["noise_ceiling"]["kendall_tau"]["mean"] == pytest.approx(expected)
+    out = tmp_path / "report"
+    assert main(["--config", str(path), "--results", str(results), "report", "--format", "json",
+                 "--out", str(out)]) == 0
+    table = json.loads((out / "frontier.json").read_text())
+    first = table["rows"][0]["cells"]
+    assert first[0]["text"].startswith("noise ceiling") and first[3]["value"] == pytest.approx(expected)

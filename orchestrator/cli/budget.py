@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from orchestrator.cli.common import emit_json
 from stereo.errors import StereoError
@@ -30,7 +31,15 @@ dataset they run there; asha fills a free slot at once. Printed as the share of 
 the same N slots ("span"); the JSON adds it in iterations ("makespan").
 
 Curves: the experiment's own (the store of --config / --results), or --curves FILE in the format of
-`orchestrate export --curves [--per-image]` (per-image lines let the confidence rule resample images).
+`orchestrate export --curves [--per-image]` (per-image lines let the confidence rule resample images), or
+--family NAME: a parametric family that stresses a strategy, generated from --seed with --replicates replicates
+(11 datasets, 4 benchmarks x 20 images, evaluated at 10/20/33/50/100 % of 1,000 iterations x batch 16):
+  smooth          one speed for all: the order at 10 % is the final order
+  late-crossing   two slow starters end first and third (they look worst early)
+  plateau         one shared plateau until a third of the schedule, then each falls to its own final error
+  noisy-early     smooth, with extra noise on the early points (the peak learning rate's)
+  diverging       one dataset looks best up to a third, then diverges and ends worst
+`orchestrate budget families --out DIR` writes them as curve files (the export format, per-image lines).
 Fidelity is against the full ranking of the other replicates' final points where the file has several
 replicates, else of the same replicate's (the JSON's "reference" says which).
 """
@@ -52,6 +61,11 @@ def register(subparsers) -> None:
     s.add_argument("--curves", metavar="FILE", default=None,
                    help="a curve file (csv or parquet, the `export --curves` format); default: the experiment's "
                         "recorded curves in the store")
+    s.add_argument("--family", metavar="NAME", default=None,
+                   help="replay on a parametric curve family instead (see below)")
+    s.add_argument("--seed", type=int, default=0, help="--family: the seed of its curves (default 0)")
+    s.add_argument("--replicates", type=int, default=3, metavar="N",
+                   help="--family: how many replicates (default 3)")
     s.add_argument("--strategy", action="append", default=[], metavar="S",
                    help="NAME[:key=value,...] (repeatable; see below)")
     s.add_argument("--top", type=int, default=3, metavar="K", help="the k of top-k recall (default 3)")
@@ -59,14 +73,41 @@ def register(subparsers) -> None:
                    help="slots (GPUs) the make-span is simulated on (default 1)")
     s.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     s.set_defaults(func=run)
+    f = sub.add_parser(
+        "families", help="write the parametric curve families (stress tests for strategies) as curve files",
+        description="Write each parametric curve family (smooth, late-crossing, plateau, noisy-early, diverging; "
+                    "see `budget simulate --help`) as DIR/NAME.csv in the `export --curves --per-image` format, "
+                    "generated deterministically from --seed: replay one with `budget simulate --curves "
+                    "DIR/NAME.csv`.")
+    f.add_argument("--out", metavar="DIR", required=True, help="folder to write NAME.csv into")
+    f.add_argument("--family", action="append", default=[], metavar="NAME", help="only these (repeatable)")
+    f.add_argument("--seed", type=int, default=0, help="seed of the curves (default 0)")
+    f.add_argument("--replicates", type=int, default=3, metavar="N", help="replicates per family (default 3)")
+    f.set_defaults(func=run_families)
 
 
-DEFAULT = ("full", "topk", "halving", "halving:confidence=no", "extrapolate", "hyperband", "asha")
+def run_families(args) -> int:
+    from orchestrator.results.curves import curves_frame
+    from orchestrator.results.families import FAMILIES, family_curves
+    names = args.family or list(FAMILIES)
+    made = [(name, family_curves(name, seed=args.seed, replicates=args.replicates)) for name in names]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, sets in made:
+        path = out / f"{name}.csv"
+        curves_frame(sets, per_image=True).to_csv(path, index=False)
+        print(f"{path}: {len(sets)} replicate(s) of {len(sets[0].datasets)} datasets", file=sys.stderr)
+    return 0
 
 
 def load_curve_sets(args):
     """The curve sets to replay: --curves FILE, else the configured experiment's recorded curves."""
     from orchestrator.results.curves import read_curves
+    if getattr(args, "family", None):
+        if args.curves:
+            raise StereoError("give --curves FILE or --family NAME, not both")
+        from orchestrator.results.families import family_curves
+        return family_curves(args.family, seed=args.seed, replicates=args.replicates), f"family {args.family}"
     if args.curves:
         sets = read_curves(args.curves)
         groups = sorted({(c.experiment, c.model) for c in sets})
@@ -88,12 +129,14 @@ def load_curve_sets(args):
 
 
 def run(args) -> int:
-    from orchestrator.results.strategies import parse_strategy, simulate
+    from orchestrator.results.strategies import DEFAULT_SPECS, parse_strategy, simulate
     if args.top < 1:
         raise StereoError(f"--top must be >= 1 (got {args.top})")
     if args.slots < 1:
         raise StereoError(f"--slots must be >= 1 (got {args.slots})")
-    specs = args.strategy or list(DEFAULT)
+    if args.replicates < 1:
+        raise StereoError(f"--replicates must be >= 1 (got {args.replicates})")
+    specs = args.strategy or list(DEFAULT_SPECS)
     strategies = [(spec, parse_strategy(spec)) for spec in specs]     # bad names and parameters: before reading
     sets, source = load_curve_sets(args)
     if not any(c.fractions() for c in sets) and any(s.name != "full" for _, s in strategies):
@@ -132,7 +175,7 @@ def print_simulation(result: dict, stream=None) -> None:
               f"{_figure(ceiling['kendall_tau'])}, top-{k} {_figure(ceiling['top_k_recall'])}", file=stream)
     else:
         print("noise ceiling: unknown (one replicate; record `replicates: N` >= 2 to measure it)", file=stream)
-    print(f"{'strategy':<28}{'compute':>9}{'span':>6}{'tau':>8}{f'top-{k}':>8}{'regret':>9}  ranking (replicate "
+    print(f"{'strategy':<28}{'compute':>17}{'span':>6}{'tau':>20}{f'top-{k}':>20}{'regret':>23}  ranking (replicate "
           f"{result['replicates'][0]}); span: make-span on {result.get('slots', 1)} slot(s) / full's", file=stream)
     for s in result["strategies"]:
         first = s["replicates"][0]
@@ -140,6 +183,6 @@ def print_simulation(result: dict, stream=None) -> None:
         order = " > ".join(f"{d}@{stopped[d]}" if d in stopped else d for d in first["ranking"])
         span = s.get("makespan_fraction") or {"mean": None}
         span = "-" if span["mean"] is None else f"{100 * span['mean']:.0f}%"
-        print(f"{s['strategy']:<28}{_figure(s['compute_fraction'], percent=True):>9}{span:>6}"
-              f"{_figure(s['kendall_tau']):>8}{_figure(s['top_k_recall']):>8}{_figure(s['regret'], 3):>9}  {order}",
+        print(f"{s['strategy']:<28}{_figure(s['compute_fraction'], percent=True):>17}{span:>6}"
+              f"{_figure(s['kendall_tau']):>20}{_figure(s['top_k_recall']):>20}{_figure(s['regret'], 3):>23}  {order}",
               file=stream)

@@ -240,17 +240,14 @@ def recorded_curves(located, command: str) -> list:
     """The configured experiment's recorded learning curves, one `CurveSet` per seed replicate
     (`orchestrator.results.curves.stored_curves`)."""
     from orchestrator.results.current import current_results
-    from orchestrator.results.curves import stored_curves
+    from orchestrator.results.curves import current_curves
     if located.config is None:
         raise StereoError(f"{command} reads the curves of the configured fine-tunes: give --config FILE (or run "
                           f"it in the folder of the experiment's configuration)")
     store = located.open_store()
     try:
         experiment = located.stored_experiment(store)
-        current = current_results(store, located.config, experiment.id)
-        replicates = [(0, current.singles), *current.planner.replicates(current.baseline)]
-        return [stored_curves(store, located.config, experiment.id, singles, replicate=r)
-                for r, singles in replicates]
+        return current_curves(store, current_results(store, located.config, experiment.id))
     finally:
         store.close()
 

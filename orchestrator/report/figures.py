@@ -201,3 +201,50 @@ def qualitative_figure(data: ReportData, runs: list[str] | None = None, per_benc
             ax.set_xticks([])
             ax.set_yticks([])
     return fig
+
+
+def frontier(data: ReportData, stem: Path, formats=("png",)) -> list[Path]:
+    """The fidelity–compute frontier of `data.frontier` (`orchestrator.report.frontier`)."""
+    fig = frontier_figure(data.frontier) if data.frontier else None
+    return [] if fig is None else _save(fig, stem, formats)
+
+
+def frontier_figure(result: dict, title: str | None = None) -> Figure | None:
+    """Kendall's tau against compute share from `strategies.simulate`'s `result`: the strategies of one name
+    (their parameter settings) joined by a line in order of compute, each point's 95 % intervals (tau and
+    compute, over replicates) as a shaded box around it, and the noise ceiling (when known) as a grey band."""
+    strategies = [s for s in result.get("strategies", []) if s["kendall_tau"]["mean"] is not None]
+    if not strategies:
+        return None
+    fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+    ax = fig.subplots()
+    ceiling = result.get("noise_ceiling")
+    if ceiling and ceiling["kendall_tau"]["mean"] is not None:
+        iv = ceiling["kendall_tau"]["interval"]
+        if iv:
+            ax.axhspan(iv[0], iv[1], color="0.85", zorder=0)
+        ax.axhline(ceiling["kendall_tau"]["mean"], color="0.45", linestyle="--", linewidth=1,
+                   label="noise ceiling")
+    names = list(dict.fromkeys(s["name"] for s in strategies))
+    colours = {n: f"C{i % 10}" for i, n in enumerate(names)}
+    for name in names:
+        group = sorted((s for s in strategies if s["name"] == name),
+                       key=lambda s: (s["compute_fraction"]["mean"], s["strategy"]))
+        xs = [100 * s["compute_fraction"]["mean"] for s in group]
+        ys = [s["kendall_tau"]["mean"] for s in group]
+        for s, x, y in zip(group, xs, ys):
+            tiv, civ = s["kendall_tau"]["interval"], s["compute_fraction"]["interval"]
+            lo, hi = (tiv if tiv else (y, y))
+            left, right = ((100 * civ[0], 100 * civ[1]) if civ else (x, x))
+            width = max(right - left, 0.8)
+            ax.fill_between([min(left, x - 0.4), min(left, x - 0.4) + width], lo, hi, color=colours[name],
+                            alpha=0.18, linewidth=0)
+        ax.plot(xs, ys, marker="o", color=colours[name], label=name, linewidth=1.2, markersize=4)
+    ax.set_xlabel("compute (% of the full ranking's iterations × batch)")
+    ax.set_ylabel("Kendall's τ against the full ranking")
+    ax.set_xlim(0, 105)
+    ax.grid(True, alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    return fig

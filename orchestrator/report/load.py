@@ -16,6 +16,7 @@ from sqlalchemy import select
 
 from orchestrator.report.budget_table import load_budget
 from orchestrator.report.curves import load_curves
+from orchestrator.report.frontier import load_frontier
 from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow, RowGroup
 from orchestrator.report.render import ReportError
 from orchestrator.results.current import ranking_strategy
@@ -242,6 +243,8 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     data.budget = load_budget(store, exp)
     data.curves = load_curves(store, exp, bench, rows, set((data.budget or {}).get("finetunes", {}).values()),
                               data.metrics)
+    if current is not None:
+        data.frontier = load_frontier(store, current)
     if per_image:
         _per_image(store, data, evaluations)
     if predictions:

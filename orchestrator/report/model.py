@@ -124,6 +124,7 @@ class ReportData:
     ground_truth: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     curves: list = field(default_factory=list)       # orchestrator.report.curves.Curve, final-ranking order
     budget: dict | None = None                       # the latest halving ranking (orchestrator.report.budget_table)
+    frontier: dict | None = None                     # strategies replayed on the curves (orchestrator.report.frontier)
     ranking: str | None = None         # which stored ranking the single table's ranks are ("#3, measured, ...")
     mix_ranking: str | None = None     # which ranking snapshot the mixes were built from
     metrics: dict[str, str] = field(default_factory=dict)   # benchmark -> headline metric name shown

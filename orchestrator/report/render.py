@@ -16,6 +16,7 @@ from orchestrator.report import html, jsonout, latex, markdown
 from orchestrator.report.budget_table import budget_table
 from orchestrator.report.confidence import single_table_bootstrap
 from orchestrator.report.curves import curves_table, learning_curves
+from orchestrator.report.frontier import frontier_caption, frontier_table
 from orchestrator.report.datasets_table import datasets_table
 from orchestrator.report.model import ReportData
 from orchestrator.report.table import Table
@@ -62,7 +63,8 @@ def build_tables(data: ReportData, *, ci: bool = False, n_boot: int = 1000, seed
     """Every table the data can fill, in the paper's order."""
     confidence = single_table_bootstrap(data, n_boot=n_boot, seed=seed) if ci else None
     tables = [datasets_table(data), single_table(data, confidence), mix_table(data), methods_table(data),
-              strategy_table(data), *group_tables(data), curves_table(data), budget_table(data)]
+              strategy_table(data), *group_tables(data), curves_table(data), budget_table(data),
+              frontier_table(data)]
     return [t for t in tables if t is not None]
 
 
@@ -82,7 +84,9 @@ def build_figures(data: ReportData, out_dir: Path, formats: tuple[str, ...],
              "Left image and colour-mapped predicted disparity of selected runs"),
             (learning_curves(data, fig_dir / "learning_curves", formats),
              "Learning curves: zero-shot error against training iterations, per benchmark and the mean "
-             "(legend in the final ranking's order)")):
+             "(legend in the final ranking's order)"),
+            (figures.frontier(data, fig_dir / "frontier", formats),
+             frontier_caption(data.frontier) if data.frontier else "")):
         out += [(p, caption) for p in paths]
     return out
 

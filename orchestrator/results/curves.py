@@ -137,6 +137,14 @@ def stored_fractions(store, experiment_id: int, singles: Mapping[str, object]) -
     return {key: sorted(fractions) for key, fractions in out.items()}
 
 
+def current_curves(store, current) -> list[CurveSet]:
+    """The current plan's recorded learning curves (`current`: `results.current.current_results`), one
+    `CurveSet` per seed replicate: replicate 0's fine-tunes, then `Planner.replicates`' (`replicates: N`)."""
+    replicates = [(0, current.singles), *current.planner.replicates(current.baseline)]
+    return [stored_curves(store, current.config, current.experiment_id, singles, replicate=r)
+            for r, singles in replicates]
+
+
 def stored_curves(store, config, experiment_id: int, singles: Mapping[str, object],
                   replicate: int = 0) -> CurveSet:
     """The experiment's recorded curves of one seed replicate (`singles`: its fine-tune per dataset): every done

@@ -254,6 +254,9 @@ class Asha:
         return min(n, keep_count(n, self.keep, self.eta)) if closed else int(math.floor(n / self.eta + 1e-9))
 
 
+#: what `budget simulate` and the report's frontier replay when not told otherwise
+DEFAULT_SPECS = ("full", "topk", "halving", "halving:confidence=no", "extrapolate", "hyperband", "asha")
+
 STRATEGIES = {"full": Full, "topk": TopK, "halving": Halving, "extrapolate": Extrapolate, "hyperband": Hyperband,
               "asha": Asha}
 _PARAMS = {"full": {}, "topk": {"k": int, "f": float},
