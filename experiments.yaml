@@ -9,8 +9,8 @@ experiment: stereo-anything
 description: Zero-shot ranking of labelled stereo datasets and their cumulative mixes (paper protocol).
 revision: 0          # change to recompute everything on purpose (the key of every node includes it)
 seed: 0
-# replicates: 3      # seed replicates of every fine-tune (replicate 0 keeps the seed; budget simulate scores
-                     # against the other replicates); the ranking itself still reads replicate 0
+# replicates: 3      # seed replicates of every fine-tune (replicate 0 keeps the seed): the ranking uses their
+                     # means, rank prints the noise ceiling; budget simulate scores against the other replicates
 protocol: stereo-anything
 
 # NMRF-Stereo on a Swin-T backbone: the model the paper ranks datasets with (its SF baseline, 13.99, is this model).

@@ -27,8 +27,11 @@ def register(subparsers) -> None:
         description="Plan and run the baseline (the pretrained model) and one fine-tune per training dataset of "
                     "the configuration, each evaluated on every benchmark; rank the datasets by the mean of the "
                     "benchmarks' headline metrics (ascending, ties by name) and store the ranking. Nodes already "
-                    "in the store are reused: a second run costs nothing. Exit 0: all done; 1: some node failed "
-                    "(the rest is stored); 2: bad configuration (nothing started).")
+                    "in the store are reused: a second run costs nothing. With `replicates: N` (N >= 2) every "
+                    "fine-tune is trained N times with derived seeds, each dataset is ranked by its mean over "
+                    "them, and the noise ceiling (Kendall's tau and top-3 agreement between the rankings of "
+                    "disjoint replicate halves) is printed and stored with the ranking. Exit 0: all done; 1: some "
+                    "node failed (the rest is stored); 2: bad configuration (nothing started).")
     add_run_arguments(p)
     p.add_argument("--budget", choices=("full", "halving", "asha"), default="full",
                    help="full (default): every fine-tune runs its whole schedule; halving: pause every fine-tune "
@@ -72,7 +75,7 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     "baseline", "budget"}; halving adds "rungs" and "fidelity")."""
     from orchestrator.planning.plan import plan_rank
     from orchestrator.results import budget
-    from orchestrator.results.current import ranked_nodes, ranking_basis
+    from orchestrator.results.current import ranked_nodes, ranking_basis, replicate_keys
     if getattr(args, "budget", "full") in ("halving", "asha"):
         planned = plan_rank(config, budget.rungs(config, args.eta))
         if args.budget == "asha":
@@ -93,7 +96,8 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         finetunes = ranked_nodes(outcome["entries"], outcome["failures"])
     # the basis says how the ranking was made: a budgeted one never passes for a full one (results.current)
     outcome["basis"] = ranking_basis(planner, finetunes, outcome["budget"]["strategy"], outcome["entries"],
-                                     outcome["failures"])
+                                     outcome["failures"], replicates=replicate_keys(planner.replicates(base)),
+                                     noise_ceiling=outcome.get("noise_ceiling"))
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
                                    basis=outcome["basis"])
     if outcome["budget"]["strategy"] != "full":  # kept apart too: the report's budget table after a full run
@@ -112,7 +116,7 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     from orchestrator.results.budget import budget_figures
     from orchestrator.results.curves import stored_fractions
     from orchestrator.results.ranking import rank
-    from orchestrator.results.stored import measured_candidates
+    from orchestrator.results.stored import replicate_candidates
     from orchestrator.running.scheduler import execute, summarize
     planner, plan, base, singles = planned or plan_rank(config)
     adopt_earlier(store, config, plan)     # an old store's paused runs under their current keys, found below
@@ -125,12 +129,23 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     if not args.quiet:
         summarize(report, plan, label="rank")
     benchmarks = [b.benchmark for b in config.benchmarks]
-    entries, failures = rank(measured_candidates(store, config, planner, singles), benchmarks)
+    candidates = replicate_candidates(store, config, planner, base, singles)
+    entries, failures = rank(candidates, benchmarks)
     entries = [dict(e, fraction_reached=1.0) for e in entries]
     sched = config.schedule("finetune")
     figures = budget_figures("full", {ds.name: sched.iters for ds in config.train}, sched.iters, sched.batch_size)
+    replicates = config.replicates
     return report.exit_code, {"entries": entries, "failures": failures, "budget": figures, "base": base,
-                              "planner": planner}
+                              "planner": planner, "replicates": replicates,
+                              "noise_ceiling": ranking_noise_ceiling(entries, replicates)}
+
+
+def ranking_noise_ceiling(entries: list[dict], replicates: int, top: int = 3) -> dict | None:
+    """`stats.noise_ceiling` of a ranking's entries (each ranked dataset's replicate means); None below 2."""
+    from orchestrator.stats import noise_ceiling
+    if replicates < 2:
+        return None
+    return noise_ceiling({e["dataset"]: [r["mean"] for r in e.get("replicates", [])] for e in entries}, top=top)
 
 
 def print_ranking(config, outcome: dict, stream=None) -> None:
@@ -154,10 +169,14 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
     partial = any(e.get("fraction_reached", 1.0) < 1 for e in outcome["entries"])
     for e in outcome["entries"]:
         reached = f"  (stopped at {e['fraction_reached']:.0%})" if e.get("fraction_reached", 1.0) < 1 else ""
+        spread = (f"  (replicates {e['spread'][0]:.2f}..{e['spread'][1]:.2f})" if e.get("spread") else "")
         print(f"{e['rank']:>4}  {e['dataset']:<24}" + "".join(f"{e['metrics'][b]:9.2f}" for b in benchmarks) +
-              f"{e['mean']:9.2f}{reached}", file=stream)
+              f"{e['mean']:9.2f}{reached}{spread}", file=stream)
     for f in outcome["failures"]:
         print(f"{'x':>4}  {f['dataset']:<24}  not ranked: {f['reason']}", file=stream)
+    if outcome.get("replicates", 1) > 1:
+        print(f"means over {outcome['replicates']} seed replicates per dataset", file=stream)
+        print(noise_ceiling_line(outcome.get("noise_ceiling")), file=stream)
     spent = outcome.get("budget")
     if spent and (partial or spent["strategy"] != "full"):
         print(f"budget {spent['strategy']}: {spent['iterations_spent']:,} of {spent['iterations_full']:,} "
@@ -168,6 +187,19 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
         print(f"against the full ranking: Kendall's tau {tau}, top-{fid['top_k']} "
               f"{'identical' if fid['top_k_identical'] else 'different'} ({fid['top_k_overlap']} in common)",
               file=stream)
+
+
+def noise_ceiling_line(ceiling: dict | None) -> str:
+    """One line for `stats.noise_ceiling`: what two full rankings with other seeds agree on."""
+    if not ceiling:
+        return "noise ceiling: not measured (needs 2 ranked datasets with every replicate done)"
+    splits = ("replicate 0 against 1" if ceiling["replicates"] == 2 else
+              f"mean over {ceiling['splits']} {'' if ceiling['split_rule'] == 'all' else 'random '}splits into "
+              f"halves of {ceiling['half']}")
+    lo, hi = ceiling["kendall_tau_range"]
+    spread = f" [{lo:.2f}, {hi:.2f}]" if ceiling["splits"] > 1 else ""
+    return (f"noise ceiling (rankings of disjoint replicate halves, {splits}): Kendall's tau "
+            f"{ceiling['kendall_tau']:.2f}{spread}, top-{ceiling['top_k']} agreement {ceiling['top_k_agreement']:.2f}")
 
 
 def require_roots(config) -> None:

@@ -44,7 +44,8 @@ def register(subparsers) -> None:
     p.add_argument("--benchmarks", default=None, metavar="B1,B2",
                    help="only these benchmark ids, in this order (default: the experiment's)")
     p.add_argument("--ci", action="store_true",
-                   help="bootstrap 95%% intervals of the means from the per-image metrics, each rank's "
+                   help="bootstrap 95%% intervals of the means from the per-image metrics (with seed "
+                        "replicates: the replicates drawn with replacement, then the images), each rank's "
                         "probability, and a flag (≈) on ranks the data cannot separate from the next")
     p.add_argument("--no-ci", action="store_true", help="html: leave the bootstrap out (faster)")
     p.add_argument("--boot", type=int, default=1000, help="bootstrap resamples for --ci (default: 1000)")

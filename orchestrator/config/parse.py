@@ -51,7 +51,8 @@ TOP = Section("An experiment of orchestrate (experiments.yaml): models, datasets
     "schedule": Key("training schedules per node kind", section=SCHEDULES, required=True),
     "protocol": Key("the evaluation protocol (masks, padding, headline metrics)", "string", enum=_protocols),
     "seed": Key("the seed of every run", "integer", schema={"minimum": 0}),
-    "replicates": Key("train each fine-tune N times with derived seeds (replicate 0 keeps the seed and its key)",
+    "replicates": Key("train each fine-tune N times with derived seeds (replicate 0 keeps the seed and its key); "
+                      "the ranking uses each dataset's mean over them and rank prints the noise ceiling",
                       "integer", schema={"minimum": 1}),
     "revision": Key("change to recompute everything on purpose (every node's key includes it)",
                     ("integer", "string")),

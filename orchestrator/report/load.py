@@ -20,6 +20,7 @@ from orchestrator.report.frontier import load_frontier
 from orchestrator.report.model import DatasetInfo, Prediction, ReportData, ResultRow, RowGroup
 from orchestrator.report.render import ReportError
 from orchestrator.results.current import ranking_strategy
+from orchestrator.results.ranking import replicate_metrics
 from orchestrator.results.stored import image_values
 from orchestrator.store import Node, Prediction as StoredPrediction
 from orchestrator.store.engine import results_folder_of, run_folder
@@ -83,10 +84,11 @@ def _rows(store, exp, benchmarks: list[str], roles=ROW_ROLES) -> tuple[list[Resu
     return rows, evaluations
 
 
-def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[ResultRow], dict]:
+def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[ResultRow], dict, dict]:
     """The rows of the current configuration's plan (`orchestrator.results.current.current_results`), with the stored
-    ranking's ranks, plus the experiment's custom runs; and {evaluation id: (row, evaluation)}."""
-    rows, evaluations = [], {}
+    ranking's ranks, plus the experiment's custom runs; {evaluation id: (row, evaluation)}; and the same of the
+    seed replicates 1..N-1 of the single runs (a single run with replicates is valued by their means)."""
+    rows, evaluations, replicate_evals = [], {}, {}
     planned = current.model_nodes()
     for r in current.model_rows():
         row = ResultRow(name=r["name"], kind=r["kind"], datasets=r["datasets"], k=r["k"], node=r["node"],
@@ -95,8 +97,19 @@ def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[Resu
         rows.append(row)
         evaluations.update({ev.id: (row, ev) for b, ev in current.model_evaluations(planned[r["node"]]).items()
                             if b in benchmarks})
+        for i, node in enumerate(current.replicate_nodes(r["name"]) if r["kind"] == "single" else []):
+            metrics = {b: v for b, v in current.metrics(node).items() if b in benchmarks and v is not None}
+            rep = ResultRow(name=f"{r['name']}#{i}", kind="replicate", datasets=r["datasets"], node=node.key,
+                            metrics=metrics, model=row.model)
+            row.replicates.append(rep)
+            if i:
+                replicate_evals.update({ev.id: (rep, ev) for b, ev in current.model_evaluations(node).items()
+                                        if b in benchmarks})
+        if row.replicates:
+            means = replicate_metrics([rep.metrics for rep in row.replicates], benchmarks)
+            row.metrics = {b: v for b, v in means.items() if v is not None}
     custom, custom_evals = _rows(store, exp, benchmarks, roles=("custom",))
-    return rows + custom, {**evaluations, **custom_evals}
+    return rows + custom, {**evaluations, **custom_evals}, replicate_evals
 
 
 def describe_ranking(ranking) -> str | None:
@@ -123,8 +136,9 @@ def _imported(store) -> list[ResultRow]:
             for r in store.imported()]
 
 
-def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single")) -> None:
-    """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark."""
+def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "single", "replicate")) -> None:
+    """Attach each row's per-image headline metric, aligned on the sorted image names of each benchmark; a single
+    run's replicate 0 shares the run's own (`ResultRow.replicates`)."""
     wanted = {i: (row, ev) for i, (row, ev) in evaluations.items() if row.kind in roles}
     values = image_values(store, {i: data.metrics.get(ev.benchmark) or ev.metric for i, (_, ev) in wanted.items()})
     for b in data.benchmarks:
@@ -135,6 +149,9 @@ def _per_image(store, data: ReportData, evaluations: dict, roles=("baseline", "s
         for i, (row, ev) in wanted.items():
             if ev.benchmark == b and values[i]:
                 row.per_image[b] = np.array([values[i].get(n, np.nan) for n in names], float)
+    for row in data.rows:
+        if row.replicates:
+            row.replicates[0].per_image = row.per_image
 
 
 def _predictions(store, data: ReportData, evaluations: dict) -> None:
@@ -216,8 +233,9 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
             raise ReportError(f"experiment {exp.name!r} has no benchmark {', '.join(unknown)} "
                               f"(configured: {', '.join(bench)})")
         bench = list(benchmarks)
+    replicate_evals: dict = {}
     if current is not None and current.config.name == exp.name:
-        rows, evaluations = _current_rows(store, exp, current, bench)
+        rows, evaluations, replicate_evals = _current_rows(store, exp, current, bench)
     else:
         current = None
         rows, evaluations = _rows(store, exp, bench)
@@ -234,6 +252,8 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
         data.ranking = describe_ranking(current.ranking)
         data.mix_ranking = describe_ranking(current.mix_ranking) if current.mixes else None
         data.metrics = {b.benchmark: b.metric for b in current.config.benchmarks}
+        data.noise_ceiling = ((current.ranking.basis or {}).get("noise_ceiling") if current.ranking is not None
+                              else None)
     for other in store.experiments():
         if other.id == exp.id:
             data.model_runs += [r for r in rows if r.kind in ("baseline", "mix")]
@@ -246,7 +266,7 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     if current is not None:
         data.frontier = load_frontier(store, current)
     if per_image:
-        _per_image(store, data, evaluations)
+        _per_image(store, data, {**evaluations, **replicate_evals})
     if predictions:
         _predictions(store, data, evaluations)
     return data

@@ -40,6 +40,16 @@ class ResultRow:
     model: str | None = None
     rank: int | None = None            # the stored ranking's rank (single runs of the current plan)
     per_image: dict[str, np.ndarray] = field(default_factory=dict)
+    # seed replicates (`replicates: N` >= 2), replicate 0 first: one row per fine-tune; `metrics` are then their
+    # means (`orchestrator.results.ranking.replicate_metrics`) and the bootstrap resamples them (`stats`)
+    replicates: list["ResultRow"] = field(default_factory=list)
+
+    def replicate_spread(self, benchmarks: list[str]) -> tuple[float, float] | None:
+        """(min, max) of the seed replicates' means, or None without replicates (or with one incomplete)."""
+        means = [r.mean(benchmarks) for r in self.replicates]
+        if len(means) < 2 or any(m is None for m in means):
+            return None
+        return min(means), max(means)
 
     def value(self, benchmark: str) -> float | None:
         """The unrounded metric, or None when missing or not finite."""
@@ -128,6 +138,7 @@ class ReportData:
     ranking: str | None = None         # which stored ranking the single table's ranks are ("#3, measured, ...")
     mix_ranking: str | None = None     # which ranking snapshot the mixes were built from
     metrics: dict[str, str] = field(default_factory=dict)   # benchmark -> headline metric name shown
+    noise_ceiling: dict | None = None  # the ranking's `orchestrator.stats.noise_ceiling` (seed replicates)
 
     def label(self, benchmark: str) -> str:
         return BENCHMARK_LABELS.get(benchmark, benchmark)

@@ -85,6 +85,9 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
     columns = ["Training data", *[data.label(b) for b in bench], "Mean", "Rank"]
     if confidence is not None:
         columns.append("P(rank)")
+    seeds = max((len(r.replicates) for r in singles), default=0)
+    if seeds > 1:
+        columns.append("Seeds min–max")
     table = Table("single", "Zero-shot cross-domain error of single-dataset fine-tunes "
                   f"(protocol {data.protocol}; lower is better)", columns, "l" + "r" * (len(columns) - 1))
     base_values = [baseline.value(b) for b in bench] + [baseline.mean(bench)] if baseline else None
@@ -92,6 +95,8 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
         cells = [_name(data.baseline_label, baseline), *_metric_cells(baseline, bench), Cell(text=MISSING)]
         if confidence is not None:
             cells[len(bench) + 1].interval = confidence.baseline_interval
+            cells.append(Cell(text=MISSING))
+        if seeds > 1:
             cells.append(Cell(text=MISSING))
         table.rows.append(Row(cells))
     body: list[Row] = []
@@ -111,6 +116,9 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
                     cells[len(bench) + 2].mark = NOT_SEPARABLE_MARK
             else:
                 cells.append(Cell())
+        if seeds > 1:
+            spread = s.row.replicate_spread(bench)
+            cells.append(Cell(text=f"{fmt(spread[0])}–{fmt(spread[1])}" if spread else None))
         body.append(Row(cells, rule_before=(i == 0 and baseline is not None)))
     _style_columns(body, 1, len(bench) + 1)
     table.rows.extend(body)
@@ -120,8 +128,18 @@ def single_table(data: ReportData, confidence=None) -> Table | None:
     if data.ranking:
         table.notes.append(f"Ranks of ranking snapshot {data.ranking}.")
     table.notes += _imported_note(singles + ([baseline] if baseline else []))
+    if seeds > 1:
+        table.notes.append(f"Each fine-tune trained {seeds} times with derived seeds: values are the means over "
+                           "the seed replicates; Seeds min–max: the lowest and highest replicate mean.")
+        if data.noise_ceiling:
+            nc = data.noise_ceiling
+            table.notes.append(f"Noise ceiling (agreement of the rankings of disjoint halves of the replicates, "
+                               f"{nc['splits']} split{'s' if nc['splits'] != 1 else ''}): Kendall's tau "
+                               f"{fmt(nc['kendall_tau'])}, top-{nc['top_k']} agreement {fmt(nc['top_k_agreement'])}.")
     if confidence is not None:
-        table.notes.append(f"Mean [95 % bootstrap interval, {confidence.n_boot} resamples of the images]; "
+        what = ("the seed replicates (drawn with replacement per dataset) and, within them, the images: both "
+                "sources of noise, training and test" if seeds > 1 else "the images")
+        table.notes.append(f"Mean [95 % bootstrap interval, {confidence.n_boot} resamples of {what}]; "
                            f"P(rank): share of resamples keeping the row's rank; {NOT_SEPARABLE_MARK}: "
                            "the data cannot separate this rank from the next one. Rows without per-image "
                            "metrics (imported) count as exact.")

@@ -18,7 +18,7 @@ from orchestrator.config import ConfigError, ExperimentConfig
 from orchestrator.planning.earlier import adopt_earlier
 from orchestrator.planning.plan import Plan, Planner, PlanNode
 from orchestrator.results.ranking import Candidate, mean_of
-from orchestrator.results.stored import headline, measured_candidates
+from orchestrator.results.stored import headline, replicate_candidates
 from orchestrator.store import program_versions
 from stereo.errors import StereoError
 
@@ -30,15 +30,32 @@ def scored_protocol(planner: Planner, benchmark) -> str:
 
 
 def ranking_basis(planner: Planner, finetunes: dict[str, str], strategy: str = "full",
-                  entries: list[dict] = (), failures: list[dict] = ()) -> dict:
+                  entries: list[dict] = (), failures: list[dict] = (), replicates: dict[str, list[str]] | None = None,
+                  noise_ceiling: dict | None = None) -> dict:
     """What a ranking is made from: per benchmark the metric and protocol, per dataset the key of the trained
     node it ranked (the fine-tune, also where `rank --budget halving` stopped it early, so that `mix` can build
     on a halving ranking of the current fine-tunes), the strategy that made it ("full", or the budget strategy)
-    and the fraction of its schedule each dataset reached (1 for a full ranking)."""
-    return {"benchmarks": {b.benchmark: {"metric": b.metric, "protocol": scored_protocol(planner, b)}
-                           for b in planner.config.benchmarks},
-            "finetunes": dict(finetunes), "strategy": strategy,
-            "fractions": {e["dataset"]: float(e.get("fraction_reached", 1.0)) for e in [*entries, *failures]}}
+    and the fraction of its schedule each dataset reached (1 for a full ranking). With seed replicates
+    (`replicates: N` >= 2) also `replicates` {dataset: the keys of its replicates 1..N-1} and, where measured, the
+    `noise_ceiling` (`orchestrator.stats.noise_ceiling`)."""
+    basis = {"benchmarks": {b.benchmark: {"metric": b.metric, "protocol": scored_protocol(planner, b)}
+                            for b in planner.config.benchmarks},
+             "finetunes": dict(finetunes), "strategy": strategy,
+             "fractions": {e["dataset"]: float(e.get("fraction_reached", 1.0)) for e in [*entries, *failures]}}
+    if replicates and any(replicates.values()):
+        basis["replicates"] = {d: list(keys) for d, keys in replicates.items()}
+    if noise_ceiling:
+        basis["noise_ceiling"] = noise_ceiling
+    return basis
+
+
+def replicate_keys(replicates: list[tuple[int, dict[str, PlanNode]]]) -> dict[str, list[str]]:
+    """{dataset: the keys of its seed replicates 1..N-1} of `Planner.replicates(base)`."""
+    out: dict[str, list[str]] = {}
+    for _, nodes in replicates:
+        for name, node in nodes.items():
+            out.setdefault(name, []).append(node.key)
+    return out
 
 
 def ranking_strategy(ranking) -> str | None:
@@ -78,6 +95,11 @@ def basis_problem(stored: dict | None, wanted: dict) -> str | None:
     changed = sorted(d for d in set(then_ft) | set(wanted["finetunes"]) if then_ft.get(d) != wanted["finetunes"].get(d))
     if changed:
         problems.append(f"the fine-tunes of {', '.join(changed)} are not the current configuration's")
+    then_rep, now_rep = stored.get("replicates") or {}, wanted.get("replicates") or {}
+    if not changed and then_rep != now_rep:
+        count = 1 + max((len(v) for v in then_rep.values()), default=0)
+        problems.append(f"it was made from {count} seed replicate{'s' if count != 1 else ''} per dataset, "
+                        f"configured now: {1 + max((len(v) for v in now_rep.values()), default=0)}")
     return "; ".join(problems) or None
 
 
@@ -103,6 +125,8 @@ class CurrentResults:
     keys: set = field(default_factory=set)                 # every key the current configuration plans
     rekeyed: dict = field(default_factory=dict)            # {earlier scheme: stored nodes moved to current keys}
     others: list[Planner] = field(default_factory=list)   # the other configured models' planners
+    # seed replicates 1..N-1 of each single run (`replicates: N`; `Planner.replicates`)
+    replicates: list[tuple[int, dict[str, PlanNode]]] = field(default_factory=list)
     _earlier: list | None = None
 
     def earlier(self) -> list[tuple]:
@@ -151,7 +175,14 @@ class CurrentResults:
         return [b.benchmark for b in self.config.benchmarks]
 
     def basis(self) -> dict:
-        return ranking_basis(self.planner, {name: node.key for name, node in self.singles.items()})
+        return ranking_basis(self.planner, {name: node.key for name, node in self.singles.items()},
+                             replicates=replicate_keys(self.replicates))
+
+    def replicate_nodes(self, dataset: str) -> list[PlanNode]:
+        """A training dataset's seed replicates, replicate 0 (the single run) first; [] with one replicate."""
+        if not self.replicates:
+            return []
+        return [self.singles[dataset], *(nodes[dataset] for _, nodes in self.replicates)]
 
     def model_evaluations(self, model: PlanNode) -> dict[str, Any]:
         """{benchmark: stored Evaluation} of a model node's current evaluations."""
@@ -169,8 +200,9 @@ class CurrentResults:
                 for b in self.config.benchmarks}
 
     def candidates(self) -> list[Candidate]:
-        """Each training dataset's single run: its headline values, or why it has none."""
-        return measured_candidates(self.store, self.config, self.planner, self.singles)
+        """Each training dataset's single run (the mean over its seed replicates where there are several): its
+        headline values, or why it has none."""
+        return replicate_candidates(self.store, self.config, self.planner, self.baseline, self.singles)
 
     def model_rows(self) -> list[dict]:
         """Baseline, single runs (with the current ranking's ranks) and mixes, as plain rows:
@@ -260,7 +292,9 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
         for e in planner.evaluations(b):
             combined.add(e)
     rekeyed = adopt_earlier(store, config, combined)   # old results whose inputs are proven equal: current keys
-    basis = ranking_basis(planner, {name: node.key for name, node in singles.items()})
+    replicates = planner.replicates(base)
+    basis = ranking_basis(planner, {name: node.key for name, node in singles.items()},
+                          replicates=replicate_keys(replicates))
     # the newest ranking made from the current basis (an older configuration's later ranking does not count),
     # a full one before a budgeted one
     chosen, problem = choose_ranking(store.rankings(experiment_id, source="measured"), basis, ranking)
@@ -290,11 +324,12 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     other_models = [(b, [m for m in ms if m.key in nodes]) for b, ms in other_models]
     model_keys = [base.key, *(n.key for n in singles.values()), *(m.key for m in mixes)]
     model_keys += [n.key for b, ms in other_models for n in (b, *ms)]
+    model_keys += [n.key for _, nodes in replicates for n in nodes.values()]
     evaluations = {e.node_key: e for e in store.evaluations(model_keys=model_keys) if e.node_key in keys}
     return CurrentResults(store=store, config=config, planner=planner, plan=plan, baseline=base, singles=singles, nodes=nodes,
                           evaluations=evaluations, ranking=chosen, ranking_problem=problem,
                           mix_ranking=mix_ranking, mixes=mixes, other_models=other_models, others=others,
-                          experiment_id=experiment_id, keys=keys, rekeyed=rekeyed)
+                          experiment_id=experiment_id, keys=keys, rekeyed=rekeyed, replicates=replicates)
 
 
 def current_results_here(store, config: ExperimentConfig, experiment_id: int, command: str) -> CurrentResults | None:

@@ -10,7 +10,7 @@ from typing import Mapping
 import numpy as np
 from sqlalchemy import select
 
-from orchestrator.results.ranking import Candidate
+from orchestrator.results.ranking import Candidate, over_replicates
 from orchestrator.store import DONE, FAILED, ImageMetric
 
 
@@ -71,6 +71,15 @@ def measured_candidates(store, config, planner, singles: Mapping[str, object]) -
                 metrics[e.spec["benchmark"]] = headline(stored[e.key], e.spec["metric"]) if e.key in stored else None
         out.append(Candidate(dataset=ds.name, label=ds.label, node=node.key, metrics=metrics, error=error))
     return out
+
+
+def replicate_candidates(store, config, planner, base, singles: Mapping[str, object]) -> list[Candidate]:
+    """Each training dataset as the ranking sees it: with `replicates: N` >= 2 its headline values are the means
+    over its N seed replicates (`ranking.over_replicates`; the planner's `replicates(base)` are replicates
+    1..N-1), else its single run (`measured_candidates`)."""
+    runs = [measured_candidates(store, config, planner, singles)]
+    runs += [measured_candidates(store, config, planner, nodes) for _, nodes in planner.replicates(base)]
+    return over_replicates(runs, [b.benchmark for b in config.benchmarks])
 
 
 def imported_candidates(store, config) -> list[Candidate]:
