@@ -10,8 +10,11 @@ import threading
 from collections.abc import Sequence
 
 import cv2
+import numba
 import numpy as np
 import torch
+from numba.core import types
+from numba.extending import intrinsic
 
 from stereo.datasets.base import Sample, Transform
 from stereo.errors import StereoError
@@ -248,12 +251,26 @@ def _step_matrix(op: int, params: dict, images: list[np.ndarray]) -> np.ndarray:
 
 def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, rows: int = 48) -> np.ndarray:
     """Rotate the hue of a uint8 RGB image through float HSV (H in degrees: no quantisation) into `dst`
-    (a new array if None; may be `img` itself).
+    (a new array if None; may be `img` itself): OpenCV's float RGB→HSV, the shift added to H, float HSV→RGB,
+    then rounding and saturating to uint8 (`cv2.convertScaleAbs`), bit for bit.
 
-    Works in bands of `rows` rows so the float intermediates stay in cache (3x faster than whole-image).
+    Rows at least `HUE_KERNEL_MIN_WIDTH` pixels wide go through `_rotate_hue_rows`, one compiled pass that
+    repeats the arithmetic of OpenCV's vectorised code in registers (2-3x faster than the round trip through
+    float buffers); narrower rows, which OpenCV converts with its scalar code, go through OpenCV itself in
+    bands of `rows` rows (the float intermediates then stay in cache).
     """
     h, w = img.shape[:2]
     dst = np.empty_like(img, order="C") if dst is None else dst
+    if w >= HUE_KERNEL_MIN_WIDTH:
+        src_rows, dst_rows = _pixel_rows(img), _pixel_rows(dst)
+        if src_rows is not None and dst_rows is not None:
+            if np.may_share_memory(img, dst):  # in place: through a scratch image (a copy costs 1/20 of the pass)
+                out = _scratch_array("hue", img.shape, np.uint8)
+                _rotate_hue_rows(*src_rows, *_pixel_rows(out), h, 3 * w, np.float32(degrees))
+                np.copyto(dst, out)
+            else:
+                _rotate_hue_rows(*src_rows, *dst_rows, h, 3 * w, np.float32(degrees))
+            return dst
     shift = (float(degrees), 0.0, 0.0, 0.0)
     rgb, hsv = _band_buffers(min(rows, h), w)
     for y in range(0, h, rows):
@@ -267,6 +284,78 @@ def rotate_hue(img: np.ndarray, degrees: float, dst: np.ndarray | None = None, r
     return dst
 
 
+# OpenCV converts a row of float pixels with its vectorised code once the row holds a vector (16 floats in its
+# AVX-512 build; measured: every pixel of a row of 16 or more, the last ones included), a narrower row with its
+# scalar code, which differs in the last bit and in wrapping a negative hue (docs/RECIPE.md).
+HUE_KERNEL_MIN_WIDTH = 16
+
+
+def _pixel_rows(img: np.ndarray) -> tuple[np.ndarray, int] | None:
+    """A uint8 H×W×3 image whose rows are contiguous (a C array or a window of one) as one flat array from its
+    first byte to its last plus the row step in bytes; None for any other layout."""
+    h, w = img.shape[:2]
+    step = img.strides[0]
+    if img.dtype != np.uint8 or img.ndim != 3 or img.strides[1:] != (3, 1) or h == 0 or (h > 1 and step < 3 * w):
+        return None
+    return np.lib.stride_tricks.as_strided(img, ((h - 1) * step + 3 * w,), (1,)), step
+
+
+@intrinsic
+def _fma32(typingctx, a, b, c):
+    """float32 a*b + c rounded once (the fused multiply-add OpenCV's x86 build uses)."""
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+    return types.float32(types.float32, types.float32, types.float32), codegen
+
+
+_F32 = np.float32
+_EPS = _F32(np.finfo(np.float32).eps)
+_TO_DEGREES = _F32(360.0) * (_F32(1.0) / _F32(360.0))  # RGB2HSV_f's hscale, rounded as OpenCV rounds it
+_TO_SECTORS = _F32(6.0) / _F32(360.0)                  # HSV2RGB_f's hscale
+_ZERO, _ONE, _TWO, _THREE, _FOUR, _FIVE, _SIX = (_F32(v) for v in range(7))
+_60, _120, _240, _360, _255 = _F32(60), _F32(120), _F32(240), _F32(360), _F32(255)
+_SIXTH = _ONE / _SIX  # as OpenCV's 1.0f / 6.0f
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _rotate_hue_rows(src, src_step, dst, dst_step, h, n, shift):
+    """`rotate_hue` of `h` rows of `n` bytes (RGB pixels), row y at src[y * src_step] / dst[y * dst_step].
+
+    Per pixel, in float32, the operations of OpenCV's vectorised RGB2HSV_f and HSV2RGB_f in their order and
+    rounding (with the multiply-adds its x86 build fuses), then `convertScaleAbs`'s round-half-even and
+    saturation. A hue pushed below 0 is not wrapped (it falls into sector 0 with a negative fraction), exactly
+    as OpenCV's vectorised code does. Branch-free, so LLVM vectorises the pixel loop; `dst` must not overlap
+    `src` (LLVM's run-time overlap check would then take its scalar loop, 15x slower).
+    """
+    for y in range(h):
+        pixels = src[y * src_step:y * src_step + n]
+        row = dst[y * dst_step:y * dst_step + n]
+        for i in range(n // 3):
+            r = _F32(pixels[3 * i])
+            g = _F32(pixels[3 * i + 1])
+            b = _F32(pixels[3 * i + 2])
+            # RGB -> HSV
+            v = max(max(r, g), b)
+            diff = v - min(min(r, g), b)
+            sat = diff / (v + _EPS)
+            r_max, g_max = r == v, g == v
+            hue = (g - b) if r_max else ((b - r) if g_max else (r - g))
+            base = ((_360 if g < b else _ZERO) if r_max else (_120 if g_max else _240))
+            hue = _fma32(hue, _60 / (diff + _EPS), base) * _TO_DEGREES
+            # the shift, then HSV -> RGB
+            hs = (hue + shift) * _TO_SECTORS
+            whole = _F32(np.int32(hs))
+            frac = hs - whole
+            t1 = v * (_ONE - sat)
+            t2 = v * _fma32(-sat, frac, _ONE)
+            t3 = v * _fma32(-sat, _ONE - frac, _ONE)
+            sector = whole - _F32(np.int32(whole * _SIXTH)) * _SIX
+            red = v if sector < _ONE else (t2 if sector == _ONE else (t1 if sector < _FOUR else (t3 if sector == _FOUR else v)))
+            green = t3 if sector < _ONE else (v if sector < _THREE else (t2 if sector == _THREE else t1))
+            blue = t1 if sector < _TWO else (t3 if sector == _TWO else (v if sector < _FIVE else t2))
+            row[3 * i] = np.uint8(min(np.rint(abs(red)), _255))
+            row[3 * i + 1] = np.uint8(min(np.rint(abs(green)), _255))
+            row[3 * i + 2] = np.uint8(min(np.rint(abs(blue)), _255))
 _scratch = threading.local()
 
 

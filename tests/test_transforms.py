@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import colorsys
 
+import cv2
 import numpy as np
 import pytest
 
+from stereo import transforms
 from stereo.errors import StereoError
 from stereo.transforms import (
     ColorJitter,
@@ -157,6 +159,66 @@ def test_banded_hue_rotation_equals_the_whole_image_rotation():
     inplace = img.copy()
     rotate_hue(inplace, 0.05 * 360.0, dst=inplace)
     np.testing.assert_array_equal(inplace, out)
+
+
+def opencv_hue_round_trip(img, degrees, dst=None):
+    """`rotate_hue` as it was written before the compiled kernel: OpenCV's float RGB->HSV, the shift added,
+    float HSV->RGB, convertScaleAbs (the reference the kernel must reproduce bit for bit)."""
+    f = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_RGB2HSV)
+    cv2.add(f, (float(degrees), 0.0, 0.0, 0.0), dst=f)
+    out = cv2.convertScaleAbs(cv2.cvtColor(f, cv2.COLOR_HSV2RGB))
+    if dst is None:
+        return out
+    dst[...] = out
+    return dst
+
+
+def test_compiled_hue_rotation_equals_opencvs_float_round_trip():
+    """Bit-equal to OpenCV on every colour of a 64-level grid and on random images, for shifts up to the
+    recipe's +-0.159 turns (negative ones included: their unwrapped hues), at widths from the scalar path's up,
+    into new arrays, into a window of a larger image and in place."""
+    cv2.setNumThreads(1)
+    levels = np.arange(0, 256, 4, dtype=np.uint8)
+    grid = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), axis=-1).reshape(-1, 3)
+    grid = np.concatenate([grid, np.random.default_rng(0).integers(0, 256, (8 * 1242 - len(grid) % 1242, 3),
+                                                                   dtype=np.uint8)])
+    images = [grid.reshape(-1, 1242, 3)]
+    rng = np.random.default_rng(1)
+    images += [rng.integers(0, 256, (5, w, 3), dtype=np.uint8) for w in (1, 7, 15, 16, 17, 31, 64, 100, 641)]
+    shifts = [0.0, 57.24, -57.24, 30.0, -30.0, 1e-4, -1e-4] + list(rng.uniform(-57.24, 57.24, 6))
+    for img in images:
+        h, w = img.shape[:2]
+        for shift in shifts:
+            want = opencv_hue_round_trip(img, shift)
+            np.testing.assert_array_equal(rotate_hue(img, shift), want, err_msg=f"width {w}, shift {shift}")
+            canvas = rng.integers(0, 256, (h + 3, w + 9, 3), dtype=np.uint8)
+            window = canvas[1:1 + h, 4:4 + w]
+            window[...] = img
+            np.testing.assert_array_equal(rotate_hue(window, shift), want)
+            before = canvas.copy()
+            assert rotate_hue(window, shift, dst=window) is window
+            np.testing.assert_array_equal(window, want)
+            window[...] = img
+            np.testing.assert_array_equal(canvas, before)  # nothing outside the window was written
+
+
+def test_augmentation_with_the_compiled_hue_equals_it_with_opencvs_round_trip(monkeypatch):
+    """The training transform's outputs for 120 seeds (every branch: orders, asymmetric, erase in and out of
+    view, crop) are the same bits with `rotate_hue` replaced by OpenCV's round trip."""
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(2)
+    smooth = cv2.resize(rng.random((12, 40, 3), dtype=np.float32), (1242, 375), interpolation=cv2.INTER_CUBIC)
+    left = np.clip(smooth * 255 + rng.normal(0, 8, smooth.shape), 0, 255).astype(np.uint8)
+    valid = rng.random((375, 1242)) < 0.3
+    sample = {"left": left, "right": np.roll(left, -17, axis=1), "disp": np.where(valid, 17.0, 0).astype(np.float32),
+              "valid": valid, "nocc": valid.copy(), "name": "t"}
+    transform = build_train_transform()
+    new = [transform(sample, np.random.default_rng(seed)) for seed in range(120)]
+    monkeypatch.setattr(transforms, "rotate_hue", opencv_hue_round_trip)
+    for seed, got in enumerate(new):
+        want = transform(sample, np.random.default_rng(seed))
+        for key in ("left", "right", "disp", "valid", "nocc"):
+            np.testing.assert_array_equal(got[key], want[key], err_msg=f"seed {seed}, {key}")
 
 
 def test_jitter_factors_stay_in_the_paper_ranges():
