@@ -14,6 +14,8 @@ import pytest
 import yaml
 
 from orchestrator.cli import main
+from orchestrator.config import load_config
+from orchestrator.planning.plan import Planner
 from orchestrator.report.model import ReportData, ResultRow
 from orchestrator.report.tables import single_table
 from orchestrator.results.ranking import Candidate, over_replicates, rank
@@ -212,3 +214,25 @@ def test_rank_with_two_replicates_ranks_their_means_and_prints_the_noise_ceiling
     assert mean_cells == pytest.approx([e["mean"] for e in out["entries"]])
     notes = " ".join(single["notes"])
     assert "both sources of noise" in notes and f"Kendall's tau {tau:.2f}" in notes
+    # the mixes are trained twice too (their replicate differs only by its seed), valued by the means
+    capsys.readouterr()
+    assert main(["--config", str(cfg), "mix", "--up-to", "2", "--quiet", "--json"]) == 0
+    mixed = json.loads(capsys.readouterr().out)
+    store = Store(f"sqlite:///{tmp_path / 'results' / 'experiments.db'}")
+    try:
+        for row in mixed["mixes"]:
+            nodes = [r["node"] for r in row["replicates"]]
+            assert nodes[0] == row["node"] and len(set(nodes)) == 2
+            assert all(n.state == "done" for n in store.nodes(nodes))
+            assert row["mean"] == pytest.approx(np.mean([stored_mean(n) for n in nodes]))
+    finally:
+        store.close()
+    planner = Planner(load_config(cfg))
+    _, mixes = planner.mix_plan([e["dataset"] for e in out["entries"]], 2, mixed["ranking_id"])
+    for mix, row in zip(mixes, mixed["mixes"]):
+        (rep,) = planner.mix_replicates(mix, planner.pretrain())
+        assert [mix.key, rep.key] == [r["node"] for r in row["replicates"]]
+        assert {k for k in mix.inputs if mix.inputs[k] != rep.inputs[k]} == {"seed"}
+    assert main(["--config", str(cfg), "report", "--format", "json", "--out", str(report), "--no-figures"]) == 0
+    mix_table = json.loads((report / "mix.json").read_text())
+    assert "Each mix trained 2 times" in " ".join(mix_table["notes"])

@@ -18,7 +18,8 @@ def register(subparsers) -> None:
                     "k = 1..K and evaluate each on every benchmark. The ranking used must have been made from the "
                     "current fine-tune nodes with the configured metric and protocol per benchmark; otherwise "
                     "`rank` runs first (what is missing is trained, the rest reused), or with --no-run the command "
-                    "refuses. Exit 0: all done; 1: some node failed, or the ranking left datasets out because "
+                    "refuses. With `replicates: N` every mix is trained N times with derived seeds and shown as "
+                    "their mean. Exit 0: all done; 1: some node failed, or the ranking left datasets out because "
                     "they failed; 2: bad input (e.g. K larger than the number of ranked datasets).")
     p.add_argument("--up-to", dest="up_to", type=int, required=True, metavar="K",
                    help="largest mix size (MIX_1..MIX_K are trained)")
@@ -71,7 +72,7 @@ def resolve_ranking(config, store, experiment_id: int, args, planned=None) -> tu
 def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int, dict]:
     """MIX_1..MIX_K of every configured model, all from the one stored ranking (the ranking model's)."""
     from orchestrator.planning.plan import Plan, model_planners
-    from orchestrator.results.ranking import mean_of
+    from orchestrator.results.ranking import mean_of, replicate_metrics
     from orchestrator.running.scheduler import execute, summarize
     if args.up_to > len(config.train):
         raise StereoError(f"--up-to {args.up_to} is larger than the number of training datasets "
@@ -103,10 +104,17 @@ def run_mix(config, store, experiment_id: int, args, planned=None) -> tuple[int,
         summarize(report, plan, label="mix")
     benchmarks = [b.benchmark for b in config.benchmarks]
     rows = []
+    by_model = {p.model.display: (p, p.pretrain()) for p in planners}
     for model, node in planned:
         metrics = model_metrics(store, node.key, config)
-        rows.append({"model": model, "k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics,
-                     "mean": mean_of(metrics, benchmarks)})
+        row = {"model": model, "k": node.k, "datasets": node.datasets, "node": node.key, "metrics": metrics}
+        replicates = by_model[model][0].mix_replicates(node, by_model[model][1])
+        if replicates:      # `replicates: N`: the mix's values are the means over its N seed replicates
+            runs = [metrics, *(model_metrics(store, r.key, config) for r in replicates)]
+            row["replicates"] = [{"replicate": i, "node": n.key, "metrics": m, "mean": mean_of(m, benchmarks)}
+                                 for i, (n, m) in enumerate(zip([node, *replicates], runs))]
+            row["metrics"] = metrics = replicate_metrics(runs, benchmarks)
+        rows.append(dict(row, mean=mean_of(metrics, benchmarks)))
     return max(rank_code, report.exit_code), {"ranking_id": ranking["ranking_id"], "ranking_strategy": strategy,
                                               "ranking": ranking["entries"],
                                               "failures": ranking["failures"], "ranking_model": config.model.display,

@@ -287,9 +287,20 @@ class Planner:
                                   label=f"{ds.name}#{replicate}", replicate=replicate)
         return self._training("finetune", f"finetune:{ds.label}", [ds], init, role="single", label=ds.name)
 
-    def mix(self, datasets: Sequence[DatasetConfig], k: int, init: PlanNode, ranking_id: int | None) -> PlanNode:
+    def mix(self, datasets: Sequence[DatasetConfig], k: int, init: PlanNode, ranking_id: int | None,
+            replicate: int = 0) -> PlanNode:
+        """MIX_k; replicate r > 0 (`replicates: N`) differs only by its seed, named `mix:k#r` with role
+        `replicate`."""
+        if replicate:
+            return self._training("mix", f"mix:{k}#{replicate}", datasets, init, role="replicate",
+                                  label=f"MIX {k}#{replicate}", k=k, ranking_id=ranking_id, replicate=replicate)
         return self._training("mix", f"mix:{k}", datasets, init, role="mix", label=f"MIX {k}", k=k,
                               ranking_id=ranking_id)
+
+    def mix_replicates(self, mix: PlanNode, base: PlanNode) -> list[PlanNode]:
+        """The seed replicates 1..N-1 of a planned MIX_k (`replicates: N`; [] with one)."""
+        datasets = [self.config.dataset(name) for name in mix.datasets]
+        return [self.mix(datasets, mix.k, base, mix.ranking_id, replicate=r) for r in range(1, self.config.replicates)]
 
     def evaluations(self, model: PlanNode, at: PlanNode | None = None) -> list[PlanNode]:
         """One evaluation of `model` per benchmark; it can run as soon as the model's checkpoint exists.
@@ -352,7 +363,8 @@ class Planner:
                 for r in range(1, self.config.replicates)]
 
     def mix_plan(self, order: Sequence[str], up_to: int, ranking_id: int | None) -> tuple[Plan, list[PlanNode]]:
-        """MIX_k = the top-k datasets of `order` (best first), for k = 1..up_to, each evaluated everywhere."""
+        """MIX_k = the top-k datasets of `order` (best first), for k = 1..up_to, each evaluated everywhere; with
+        `replicates: N` the plan also holds each mix's replicates 1..N-1 (`mix_replicates`)."""
         if up_to < 1:
             raise ConfigError(f"--up-to must be at least 1, got {up_to}")
         if up_to > len(order):
@@ -362,6 +374,9 @@ class Planner:
         base = self._with_evals(plan, self.pretrain())
         datasets = [self.config.dataset(name) for name in order]
         mixes = [self._with_evals(plan, self.mix(datasets[:k], k, base, ranking_id)) for k in range(1, up_to + 1)]
+        for mix in mixes:      # seed replicates (`replicates: N`), each mix trained N times
+            for node in self.mix_replicates(mix, base):
+                self._with_evals(plan, node)
         return plan, mixes
 
 

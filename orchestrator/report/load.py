@@ -87,7 +87,7 @@ def _rows(store, exp, benchmarks: list[str], roles=ROW_ROLES) -> tuple[list[Resu
 def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[ResultRow], dict, dict]:
     """The rows of the current configuration's plan (`orchestrator.results.current.current_results`), with the stored
     ranking's ranks, plus the experiment's custom runs; {evaluation id: (row, evaluation)}; and the same of the
-    seed replicates 1..N-1 of the single runs (a single run with replicates is valued by their means)."""
+    seed replicates 1..N-1 of the single runs and mixes (a run with replicates is valued by their means)."""
     rows, evaluations, replicate_evals = [], {}, {}
     planned = current.model_nodes()
     for r in current.model_rows():
@@ -97,12 +97,12 @@ def _current_rows(store, exp, current, benchmarks: list[str]) -> tuple[list[Resu
         rows.append(row)
         evaluations.update({ev.id: (row, ev) for b, ev in current.model_evaluations(planned[r["node"]]).items()
                             if b in benchmarks})
-        for i, node in enumerate(current.replicate_nodes(r["name"]) if r["kind"] == "single" else []):
+        for i, node in enumerate(current.replicates_of(planned[r["node"]])):
             metrics = {b: v for b, v in current.metrics(node).items() if b in benchmarks and v is not None}
             rep = ResultRow(name=f"{r['name']}#{i}", kind="replicate", datasets=r["datasets"], node=node.key,
                             metrics=metrics, model=row.model)
             row.replicates.append(rep)
-            if i:
+            if i and r["kind"] == "single":     # the bootstrap (--ci) resamples the single runs
                 replicate_evals.update({ev.id: (rep, ev) for b, ev in current.model_evaluations(node).items()
                                         if b in benchmarks})
         if row.replicates:

@@ -172,6 +172,10 @@ def mix_table(data: ReportData) -> Table | None:
     _style_columns(table.rows, 1 + len(order), len(bench) + 1, second=False)
     if data.mix_ranking:
         table.notes.append(f"Mixes built from ranking snapshot {data.mix_ranking}.")
+    seeds = max((len(r.replicates) for r in mixes), default=0)
+    if seeds > 1:
+        table.notes.append(f"Each mix trained {seeds} times with derived seeds: values are the means over the seed "
+                           "replicates.")
     table.notes += _imported_note(mixes)
     return table
 

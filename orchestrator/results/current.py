@@ -127,6 +127,8 @@ class CurrentResults:
     others: list[Planner] = field(default_factory=list)   # the other configured models' planners
     # seed replicates 1..N-1 of each single run (`replicates: N`; `Planner.replicates`)
     replicates: list[tuple[int, dict[str, PlanNode]]] = field(default_factory=list)
+    # {MIX_k key: its seed replicates 1..N-1}, of every model's mixes
+    mix_replicates: dict[str, list[PlanNode]] = field(default_factory=dict)
     _earlier: list | None = None
 
     def earlier(self) -> list[tuple]:
@@ -183,6 +185,14 @@ class CurrentResults:
         if not self.replicates:
             return []
         return [self.singles[dataset], *(nodes[dataset] for _, nodes in self.replicates)]
+
+    def replicates_of(self, node: PlanNode) -> list[PlanNode]:
+        """A single run's or a mix's seed replicates, replicate 0 (`node`) first; [] with one replicate."""
+        if node.key in self.mix_replicates:
+            return [node, *self.mix_replicates[node.key]]
+        if node.role == "single" and node.datasets and self.singles.get(node.datasets[0]) is node:
+            return self.replicate_nodes(node.datasets[0])
+        return []
 
     def model_evaluations(self, model: PlanNode) -> dict[str, Any]:
         """{benchmark: stored Evaluation} of a model node's current evaluations."""
@@ -301,6 +311,7 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     mix_ranking = _mix_ranking(store, experiment_id, chosen)
     mixes: list[PlanNode] = []
     mixed = Plan()
+    mix_replicates: dict[str, list[PlanNode]] = {}
     if mix_ranking is not None:
         order = mix_order(mix_ranking, config)
         for p, other in [(planner, None), *zip(others, other_models)]:
@@ -311,6 +322,8 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
             except ConfigError:
                 continue
             mixed.extend(mix_plan)
+            p_base = base if other is None else other[0]
+            mix_replicates.update((m.key, p.mix_replicates(m, p_base)) for m in planned_mixes)
             if other is None:
                 mixes = planned_mixes
             else:
@@ -325,11 +338,15 @@ def current_results(store, config: ExperimentConfig, experiment_id: int, *, plan
     model_keys = [base.key, *(n.key for n in singles.values()), *(m.key for m in mixes)]
     model_keys += [n.key for b, ms in other_models for n in (b, *ms)]
     model_keys += [n.key for _, nodes in replicates for n in nodes.values()]
+    model_keys += [n.key for m in [*mixes, *(m for _, ms in other_models for m in ms)]
+                   for n in mix_replicates.get(m.key, [])]
     evaluations = {e.node_key: e for e in store.evaluations(model_keys=model_keys) if e.node_key in keys}
     return CurrentResults(store=store, config=config, planner=planner, plan=plan, baseline=base, singles=singles, nodes=nodes,
                           evaluations=evaluations, ranking=chosen, ranking_problem=problem,
                           mix_ranking=mix_ranking, mixes=mixes, other_models=other_models, others=others,
-                          experiment_id=experiment_id, keys=keys, rekeyed=rekeyed, replicates=replicates)
+                          experiment_id=experiment_id, keys=keys, rekeyed=rekeyed, replicates=replicates,
+                          mix_replicates={m.key: mix_replicates.get(m.key, []) for m in
+                                          [*mixes, *(m for _, ms in other_models for m in ms)] if mix_replicates.get(m.key)})
 
 
 def current_results_here(store, config: ExperimentConfig, experiment_id: int, command: str) -> CurrentResults | None:
