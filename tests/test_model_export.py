@@ -87,6 +87,20 @@ def test_torchscript_export_of_a_small_net(tmp_path, capsys):
         assert torch.allclose(loaded(left, right), model(left, right), atol=1e-4)
 
 
+@pytest.mark.slow
+def test_an_operator_without_an_onnx_equivalent_exits_2_naming_it(tmp_path, capsys):
+    """What stops torch's exporter is named in one line (not its multi-line report); nothing is written."""
+    name = "train_toys:diagonal_toy"
+    ckpt = save_checkpoint(tmp_path / "toy.pt", create_model(name))
+    out = tmp_path / "toy.onnx"
+    assert main(["models", "export", name, "--checkpoint", str(ckpt), "--height", "64", "--width", "64",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and (f"ONNX export of {name} failed: the operator prims.as_strided_scatter has no ONNX "
+                              f"equivalent in this torch ({torch.__version__})") in err[0], err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["toy.pt"]
+
+
 @pytest.mark.parametrize("case", ["size", "other-model", "not-a-checkpoint"])
 def test_bad_input_exits_2_in_one_line_and_writes_nothing(tmp_path, capsys, case):
     torch.manual_seed(0)

@@ -125,6 +125,25 @@ def grouped_tiny(**kw) -> GroupedTiny:
     return GroupedTiny(**kw)
 
 
+class DiagonalToy(nn.Module):
+    """Mixes rows through a matrix whose diagonal is filled in place: torch.export keeps it as
+    `prims.as_strided_scatter`, which has no ONNX function (an export that must fail naming the operator)."""
+
+    def __init__(self):
+        super().__init__()
+        self.gain = nn.Parameter(torch.ones(1))
+
+    def forward(self, left, right):
+        diff = (left - right).mean(1, keepdim=True) * self.gain
+        mix = torch.zeros(diff.shape[-2], diff.shape[-2], device=diff.device)
+        mix.fill_diagonal_(1.0)
+        return torch.einsum("ij,bcjw->bciw", mix, diff)
+
+
+def diagonal_toy() -> DiagonalToy:
+    return DiagonalToy()
+
+
 def not_a_module():
     return "not a model"
 

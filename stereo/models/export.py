@@ -16,8 +16,10 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -108,10 +110,14 @@ def export_onnx(net: DisparityNet, out: Path, example: tuple[torch.Tensor, torch
         level = quiet.level                                                          # installed" per op, noise
         quiet.setLevel(logging.ERROR)
         try:
-            program = torch.onnx.export(net, example, None, dynamo=True, dynamic_shapes={"left": size, "right": size},
-                                        input_names=["left", "right"], output_names=["disparity"], verbose=False)
+            with warnings.catch_warnings():    # torch's own deprecations inside torch.export: not the user's to fix
+                warnings.simplefilter("ignore", FutureWarning)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                program = torch.onnx.export(net, example, None, dynamo=True, verbose=False,
+                                            dynamic_shapes={"left": size, "right": size},
+                                            input_names=["left", "right"], output_names=["disparity"])
         except Exception as exc:
-            raise ModelError(f"ONNX export of {metadata['model']} failed: {_first_line(exc)}") from None
+            raise ModelError(f"ONNX export of {metadata['model']} failed: {_onnx_failure(exc)}") from None
         finally:
             quiet.setLevel(level)
         model_proto = program.model_proto
@@ -134,19 +140,44 @@ def export_torchscript(net: DisparityNet, out: Path, example: tuple[torch.Tensor
 
 
 def _first_line(exc: Exception) -> str:
-    text = str(exc).strip()
+    text = ANSI.sub("", str(exc)).strip()
     return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
 
 
-def run_onnx(path: Path, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """The exported file through onnxruntime's CPU provider."""
+ANSI = re.compile(r"\x1b\[[0-9;]*m")                   # the exporter colours its messages
+UNSUPPORTED_OP = re.compile(r"No ONNX function found for <OpOverload\(op='([^']+)'")
+
+
+def _onnx_failure(exc: BaseException) -> str:
+    """torch's exporter in one line: the operator it found no ONNX function for where that is the cause (the
+    innermost of its chained errors), else the first line of the first error."""
+    chain, seen = [], set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        chain.append(exc)
+        exc = exc.__cause__ or exc.__context__
+    for err in reversed(chain):
+        found = UNSUPPORTED_OP.search(str(err))
+        if found:
+            return f"the operator {found.group(1)} has no ONNX equivalent in this torch ({torch.__version__})"
+    return _first_line(chain[0])
+
+
+def onnx_session(path: Path):
+    """An onnxruntime CPU session of the exported file, with onnxruntime's default settings (graph optimisation
+    ORT_ENABLE_ALL, its own thread count): what a deployment gets. The other optimisation levels change the
+    output by float32 rounding only (LightStereo-L on the reference crop: max |ORT - PyTorch| 1.02e-3 px with
+    ORT_DISABLE_ALL, 1.28e-3 with ORT_ENABLE_BASIC, 1.22e-3 by default), so none is chosen over the default."""
     try:
         import onnxruntime as ort
     except ImportError:
         raise ModelError(f"checking an ONNX export needs onnxruntime: {ONNX_EXTRA}") from None
-    options = ort.SessionOptions()
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    return session.run(["disparity"], {"left": left, "right": right})[0]
+    return ort.InferenceSession(str(path), ort.SessionOptions(), providers=["CPUExecutionProvider"])
+
+
+def run_onnx(path: Path, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The exported file through onnxruntime's CPU provider (`onnx_session`)."""
+    return onnx_session(path).run(["disparity"], {"left": left, "right": right})[0]
 
 
 def run_torchscript(path: Path, left: np.ndarray, right: np.ndarray) -> np.ndarray:

@@ -83,11 +83,11 @@ def window_self_edge_mask(window: tuple[int, int, int], device=None) -> torch.Te
     """Additive mask over the tokens of one window, ordered (row, col, candidate): −inf between different
     candidates of the same pixel (no message along self edges), 0 elsewhere and on the diagonal."""
     h, w, n = window
-    pos = torch.arange(h * w, dtype=torch.float32, device=device).repeat_interleave(n)
-    diff = pos[:, None] - pos[None, :]
-    mask = torch.zeros_like(diff).masked_fill(diff == 0, float("-inf"))
-    mask.fill_diagonal_(0.0)
-    return mask
+    token = torch.arange(h * w * n, device=device)
+    pixel = token.div(n, rounding_mode="floor")
+    other_candidate = (pixel[:, None] == pixel[None, :]) & (token[:, None] != token[None, :])
+    # built out of place: an in-place diagonal fill becomes as_strided_scatter, which ONNX cannot express
+    return torch.zeros(other_candidate.shape, device=device).masked_fill(other_candidate, float("-inf"))
 
 
 def shifted_window_region_mask(size: tuple[int, int], window: tuple[int, int], shift: int, fill: float,

@@ -3,8 +3,6 @@
 between them, outputs of every stage (strides 4, 8, 16, 32) as B×C×H×W."""
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -121,7 +119,7 @@ class SwinStage(nn.Module):
 
     def forward(self, x: torch.Tensor, H: int, W: int):
         ws = self.window
-        Hp, Wp = math.ceil(H / ws) * ws, math.ceil(W / ws) * ws
+        Hp, Wp = -(-H // ws) * ws, -(-W // ws) * ws      # ceil in integers (torch.export-friendly)
         mask = shifted_window_region_mask((Hp, Wp), (ws, ws), self.shift, SWIN_MASK_FILL, x.device)
         for block in self.blocks:
             x = block(x, H, W, mask)
