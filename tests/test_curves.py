@@ -197,6 +197,29 @@ def test_a_live_asha_and_its_replay_agree(recorded, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("spec", ["topk:k=1", "hyperband:eta=100,keep=1"])
+def test_any_strategy_runs_live_as_its_replay(recorded, tmp_path, capsys, spec):
+    """`rank --budget SPEC` takes any strategy of `budget simulate` (on a copy of the recorded store, whose
+    segments exist: the live run only looks them up) and decides as the replay does."""
+    import shutil
+    path, results, _, _ = recorded
+    copy = tmp_path / "r"
+    shutil.copytree(results, copy)
+    capsys.readouterr()
+    assert main(["--config", str(path), "--results", str(copy), "rank", "--budget", spec, "--quiet", "--json"]) == 0
+    live = json.loads(capsys.readouterr().out)
+    assert main(["--config", str(path), "--results", str(copy), "budget", "simulate", "--strategy", spec,
+                 "--json"]) == 0
+    (s,) = json.loads(capsys.readouterr().out)["strategies"]
+    rep = s["replicates"][0]
+    assert rep["ranking"] == [e["dataset"] for e in live["entries"]]
+    assert dict(rep["budget"], strategy=live["budget"]["strategy"]) == live["budget"]
+    assert live["budget"]["iterations_spent"] == 4 + 2 + 2      # one to the end, two stopped at half time
+    assert main(["--config", str(path), "--results", str(copy), "rank", "--budget", "topk:q=1"]) == 2
+    assert "unknown parameter(s) q" in capsys.readouterr().err
+
+
+@pytest.mark.slow
 def test_the_report_shows_the_frontier_that_budget_simulate_prints(recorded, tmp_path, capsys):
     path, results, _, _ = recorded
     db = results / "experiments.db"

@@ -42,12 +42,12 @@ def open_existing(config) -> tuple[object | None, str | None]:
 
 
 def rank_plan(config, args):
-    """The plan `rank` would run (halving and asha plan their rungs too: an upper bound of what they train)."""
+    """The plan `rank` would run (a budget strategy plans its rungs too: an upper bound of what it trains)."""
     from orchestrator.planning.plan import plan_rank
     fractions = ()
-    if getattr(args, "budget", "full") in ("halving", "asha"):
-        from orchestrator.results import budget
-        fractions = budget.rungs(config, args.eta)
+    if getattr(args, "budget", "full") != "full":
+        from orchestrator.results.budget import live_strategy
+        fractions = live_strategy(args.budget, config, eta=args.eta, keep=args.keep).fractions(config.evaluation.at)
     return plan_rank(config, fractions, dry_run=True)
 
 

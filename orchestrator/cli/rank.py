@@ -33,14 +33,16 @@ def register(subparsers) -> None:
                     "disjoint replicate halves) is printed and stored with the ranking. Exit 0: all done; 1: some "
                     "node failed (the rest is stored); 2: bad configuration (nothing started).")
     add_run_arguments(p)
-    p.add_argument("--budget", choices=("full", "halving", "asha"), default="full",
+    p.add_argument("--budget", default="full", metavar="STRATEGY",
                    help="full (default): every fine-tune runs its whole schedule; halving: pause every fine-tune "
                         "at the rungs (evaluation.at fractions below 1, else 1/eta^2 and 1/eta), stop the datasets "
                         "whose mean is confidently (95 %% bootstrap over the benchmark images) worse than the "
                         "K-th best, and train only the rest further; asha: asynchronous successive halving on "
                         "the same rungs (a dataset goes on as soon as it is in the top 1/eta of those that "
-                        "finished its rung, in the order a schedule on --slots slots finishes them; the code "
-                        "`budget simulate --strategy asha` replays); `--budget full` later continues them")
+                        "finished its rung, in the order a schedule on --slots slots finishes them); any strategy "
+                        "of `budget simulate` with its parameters (NAME:key=value,...: extrapolate:rungs=0.2/0.5, "
+                        "topk:k=5,f=0.2, hyperband, halving:eta=2,keep=4), run by the code the simulator "
+                        "replays; `--budget full` later continues the stopped fine-tunes")
     p.add_argument("--eta", type=float, default=3.0,
                    help="halving's reduction factor: K = max(--keep, ceil(datasets still running / eta)) and the "
                         "default rungs 1/eta^2, 1/eta (default 3)")
@@ -76,16 +78,13 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     from orchestrator.planning.plan import plan_rank
     from orchestrator.results import budget
     from orchestrator.results.current import ranked_nodes, ranking_basis, replicate_keys
-    if getattr(args, "budget", "full") in ("halving", "asha"):
-        planned = plan_rank(config, budget.rungs(config, args.eta))
-        if args.budget == "asha":
-            code, outcome = budget.run_asha(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
-                                            slots=args.slots or config.executor.slots or 1,
-                                            retry_failed=args.retry_failed, rerun=args.rerun, display=not args.quiet)
-        else:
-            code, outcome = budget.run_halving(config, store, experiment_id, planned, keep=args.keep, eta=args.eta,
-                                               seed=config.seed, retry_failed=args.retry_failed, rerun=args.rerun,
-                                               display=not args.quiet)
+    if getattr(args, "budget", "full") != "full":
+        strategy = budget.live_strategy(args.budget, config, eta=args.eta, keep=args.keep)
+        planned = plan_rank(config, strategy.fractions(config.evaluation.at))
+        code, outcome = budget.run_strategy(config, store, experiment_id, planned, strategy,
+                                            retry_failed=args.retry_failed, rerun=args.rerun,
+                                            display=not args.quiet, top=args.keep,
+                                            slots=args.slots or config.executor.slots or 1)
         planner, base = planned[0], planned[2]
         # the basis names each dataset's fine-tune (a stopped one's entry names the segment it reached), so
         # `mix` builds on a halving ranking as on a full one
@@ -230,10 +229,13 @@ def run(args) -> int:
     from orchestrator.planning.plan import plan_rank
     from orchestrator.running.session import open_store, register_experiment
     config = load_config(args)
-    if args.budget in ("halving", "asha") and (args.eta <= 1 or args.keep < 1 or (args.slots or 1) < 1):
-        from orchestrator.config import ConfigError
-        raise ConfigError(f"--budget {args.budget} needs --eta > 1, --keep >= 1 and --slots >= 1 "
-                          f"(got --eta {args.eta}, --keep {args.keep}, --slots {args.slots})")
+    if args.budget != "full":
+        if args.eta <= 1 or args.keep < 1 or (args.slots or 1) < 1:
+            from orchestrator.config import ConfigError
+            raise ConfigError(f"--budget {args.budget} needs --eta > 1, --keep >= 1 and --slots >= 1 "
+                              f"(got --eta {args.eta}, --keep {args.keep}, --slots {args.slots})")
+        from orchestrator.results.budget import live_strategy
+        live_strategy(args.budget, config, eta=args.eta, keep=args.keep)      # a bad strategy: exit 2 now
     if args.dry_run:
         from orchestrator.cli import _dryrun
         return _dryrun.run(args, config, "rank")

@@ -13,6 +13,7 @@ store, Kendall's tau and the top-k agreement say how far the budget ranking is f
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 from orchestrator.planning.plan import check_runnable
@@ -20,13 +21,27 @@ from orchestrator.planning.segments import evaluations_of, segment_key, subplan
 from orchestrator.results.curves import Standing, read_standing, stored_fractions  # noqa: F401 (the budget's own)
 from orchestrator.results.ranking import rank
 from orchestrator.results.stored import measured_candidates
-from orchestrator.results.strategies import (Asha, Halving, budget_figures, budget_ranking, drive,  # noqa: F401
+from orchestrator.results.strategies import (Asha, Halving, _check, budget_figures, parse_strategy, budget_ranking, drive,  # noqa: F401
                                              fidelity, halving_fractions, halving_step, keep_count)
 from orchestrator.running.scheduler import execute, summarize
 from orchestrator.running.states import reset_nodes
 from orchestrator.stats import kendall_tau  # noqa: F401  (budget's callers read it here)
 
 STRATEGIES = ("full", "halving", "asha")
+
+
+def live_strategy(spec: str, config, *, eta: float = 3.0, keep: int = 3):
+    """The strategy `rank --budget SPEC` runs: `strategies.parse_strategy(SPEC)` (`halving`, `asha`,
+    `extrapolate:rungs=0.2/0.5`, `topk:k=5,f=0.2`, ...; StereoError naming an unknown name or parameter). A bare
+    name takes `eta` and `keep` from `--eta`/`--keep` where the strategy has them, and halving the
+    configuration's seed, as `run_halving` does."""
+    strategy = parse_strategy(spec)
+    if ":" not in spec:
+        fields = vars(strategy)
+        given = {"eta": float(eta), "keep": int(keep), "seed": int(config.seed)}
+        strategy = dataclasses.replace(strategy, **{k: v for k, v in given.items() if k in fields})
+        _check(strategy, f"{spec} --eta {eta} --keep {keep}")
+    return strategy
 
 
 def rungs(config, eta: float) -> list[float]:

@@ -225,8 +225,12 @@ class Hyperband:
     seed: int = 0
     name = "hyperband"
 
+    def fractions(self, recorded: Sequence[float]) -> list[float]:
+        """Every rung any bracket decides at."""
+        return list(self.rungs) if self.rungs else halving_fractions(recorded, self.eta)
+
     def brackets(self, recorded: Sequence[float]) -> list[Halving]:
-        fractions = list(self.rungs) if self.rungs else halving_fractions(recorded, self.eta)
+        fractions = self.fractions(recorded)
         return [Halving(eta=self.eta, keep=self.keep, rungs=tuple(fractions[b:]), confidence=self.confidence,
                         level=self.level, n_boot=self.n_boot, seed=self.seed) for b in range(len(fractions))]
 
