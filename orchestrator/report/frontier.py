@@ -3,8 +3,10 @@
 
 Present when the store holds curves: every dataset's full fine-tune and evaluations below the full schedule
 (`evaluation.at`, or a halving run continued with `rank --budget full`), in every seed replicate. The noise
-ceiling — each replicate's full ranking against the other replicates' — needs two replicates or more; with one
-the table and the figure say it is unknown. Replaying reads only: nothing is trained, evaluated or stored.
+ceiling drawn is the one stored with the ranking (`rank` with `replicates: N`: `orchestrator.stats.noise_ceiling`,
+disjoint replicate halves) when there is one, else the one the curves give (`strategies.noise_ceiling`: each
+replicate's full ranking against the other replicates', the measure every strategy's fidelity uses); both need
+two replicates or more, and with one the table and the figure say it is unknown. Replaying reads only: nothing is trained, evaluated or stored.
 """
 from __future__ import annotations
 
@@ -13,10 +15,21 @@ from orchestrator.results.curves import current_curves
 from orchestrator.results.strategies import DEFAULT_SPECS, parse_strategy, simulate
 
 
-def load_frontier(store, current, *, specs=DEFAULT_SPECS, slots: int | None = None) -> dict | None:
+def stored_ceiling_entry(nc: dict) -> dict:
+    """A stored `stats.noise_ceiling` in the frontier's shape (mean and interval: here the range over splits)."""
+    return {"kendall_tau": {"mean": nc["kendall_tau"], "interval": list(nc.get("kendall_tau_range") or []) or None,
+                            "n": nc.get("splits")},
+            "top_k_recall": {"mean": nc.get("top_k_agreement"), "interval": None, "n": nc.get("splits")},
+            "source": f"stored with the ranking: {nc.get('replicates')} replicates, rankings of disjoint halves "
+                      f"({nc.get('splits')} split(s); range over the splits)", "replicates": nc.get("replicates")}
+
+
+def load_frontier(store, current, *, specs=DEFAULT_SPECS, slots: int | None = None,
+                  stored_ceiling: dict | None = None) -> dict | None:
     """`simulate`'s result for `specs` on the current plan's curves (`current`: `results.current`), on the
     configured executor slots (else 1); None when some replicate misses a final point or nothing was recorded
-    below the full schedule."""
+    below the full schedule. A `stored_ceiling` (the ranking's) replaces the curves' noise ceiling, which stays
+    under "noise_ceiling_curves"."""
     sets = [c for c in current_curves(store, current) if c.points]
     if not sets:
         return None
@@ -26,6 +39,9 @@ def load_frontier(store, current, *, specs=DEFAULT_SPECS, slots: int | None = No
     slots = slots or current.config.executor.slots or 1
     result = simulate([(s, parse_strategy(s)) for s in specs], sets, top=3, slots=slots)
     result.update(iters=sets[0].iters, batch=sets[0].batch, datasets=list(sets[0].datasets))
+    if stored_ceiling and stored_ceiling.get("kendall_tau") is not None:
+        result["noise_ceiling_curves"] = result["noise_ceiling"]
+        result["noise_ceiling"] = stored_ceiling_entry(stored_ceiling)
     return result
 
 
@@ -51,7 +67,7 @@ def frontier_table(data) -> Table | None:
     if ceiling:
         tau, tau_iv = _plain(ceiling["kendall_tau"])
         top, top_iv = _plain(ceiling["top_k_recall"])
-        rows.append(Row([text_cell("noise ceiling (full vs other replicates)"), Cell(value=100.0, digits=0),
+        rows.append(Row([text_cell("noise ceiling"), Cell(value=100.0, digits=0),
                          Cell(value=100.0, digits=0), Cell(value=tau, interval=tau_iv),
                          Cell(value=top, interval=top_iv), Cell()]))
     for s in f["strategies"]:
@@ -70,7 +86,9 @@ def frontier_table(data) -> Table | None:
              f"interval over replicates. Compute: iterations × batch against the full ranking's; make-span: its "
              f"schedule on {f['slots']} slot(s), a segment taking time equal to its iterations, against the full "
              f"ranking's. `orchestrate budget simulate --json` prints the same numbers."]
-    if not ceiling:
+    if ceiling:
+        notes.append(f"Noise ceiling: {ceiling['source']}.")
+    else:
         notes.append("Noise ceiling unknown: one seed replicate (`replicates: N` with N >= 2 measures it).")
     return Table(key="frontier", caption="Ranking on a budget: fidelity against compute for each strategy "
                  "(the frontier)", columns=["Strategy", "Compute %", "Make-span %", "Kendall's τ",
@@ -80,7 +98,7 @@ def frontier_table(data) -> Table | None:
 
 def frontier_caption(frontier: dict) -> str:
     ceiling = frontier.get("noise_ceiling")
-    tail = ("the noise ceiling (each replicate's full ranking against the others') drawn as the grey band" if ceiling
+    tail = (f"the noise ceiling ({ceiling['source']}) drawn dashed, its interval grey" if ceiling
             else "no noise ceiling: one seed replicate (`replicates: N` >= 2 measures it)")
     return ("Fidelity (Kendall's τ against the full ranking) against compute (share of the full ranking's "
             "iterations × batch), one colour per strategy, 95 % intervals over replicates shaded; " + tail)

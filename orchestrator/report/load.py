@@ -264,7 +264,7 @@ def load_report_data(store, experiment: str | None = None, *, benchmarks: list[s
     data.curves = load_curves(store, exp, bench, rows, set((data.budget or {}).get("finetunes", {}).values()),
                               data.metrics)
     if current is not None:
-        data.frontier = load_frontier(store, current)
+        data.frontier = load_frontier(store, current, stored_ceiling=data.noise_ceiling)
     if per_image:
         _per_image(store, data, {**evaluations, **replicate_evals})
     if predictions:

@@ -595,8 +595,8 @@ def noise_ceiling(curve_sets: Sequence[CurveSet], *, top: int = 3) -> dict | Non
         k = min(top, len(reference))
         taus.append(kendall_tau(order, reference))
         recalls.append(len(set(order[:k]) & set(reference[:k])) / k if k else None)
-    return {"kendall_tau": _interval(taus), "top_k_recall": _interval(recalls), "source": "replicate curves",
-            "replicates": len(taus)}
+    return {"kendall_tau": _interval(taus), "top_k_recall": _interval(recalls), "replicates": len(taus),
+            "source": f"replicate curves: each of {len(taus)} replicates' full ranking against the others' mean"}
 
 
 def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[CurveSet], *, top: int = 3,
