@@ -297,6 +297,8 @@ def _pixel_rows(img: np.ndarray) -> tuple[np.ndarray, int] | None:
     step = img.strides[0]
     if img.dtype != np.uint8 or img.ndim != 3 or img.strides[1:] != (3, 1) or h == 0 or (h > 1 and step < 3 * w):
         return None
+    if img.flags.c_contiguous:
+        return img.reshape(-1), step
     return np.lib.stride_tricks.as_strided(img, ((h - 1) * step + 3 * w,), (1,)), step
 
 
@@ -356,6 +358,8 @@ def _rotate_hue_rows(src, src_step, dst, dst_step, h, n, shift):
             row[3 * i] = np.uint8(min(np.rint(abs(red)), _255))
             row[3 * i + 1] = np.uint8(min(np.rint(abs(green)), _255))
             row[3 * i + 2] = np.uint8(min(np.rint(abs(blue)), _255))
+
+
 _scratch = threading.local()
 
 
