@@ -236,3 +236,14 @@ def test_rank_with_two_replicates_ranks_their_means_and_prints_the_noise_ceiling
     assert main(["--config", str(cfg), "report", "--format", "json", "--out", str(report), "--no-figures"]) == 0
     mix_table = json.loads((report / "mix.json").read_text())
     assert "Each mix trained 2 times" in " ".join(mix_table["notes"])
+
+
+def test_a_ranking_of_another_replicate_count_does_not_count():
+    from orchestrator.results.current import basis_problem
+    one = {"benchmarks": {"eth3d": {"metric": "epe", "protocol": "p"}}, "finetunes": {"a": "k0", "b": "j0"}}
+    two = dict(one, replicates={"a": ["k1"], "b": ["j1"]}, noise_ceiling={"kendall_tau": 1.0})
+    assert basis_problem(one, one) is None and basis_problem(two, dict(two, noise_ceiling=None)) is None
+    assert basis_problem(one, two) == ("it was made from 1 seed replicate per dataset, configured now: 2")
+    assert basis_problem(two, one) == ("it was made from 2 seed replicates per dataset, configured now: 1")
+    # another replicate key (its seed or data changed): the ranking is not the current one either
+    assert basis_problem(dict(two, replicates={"a": ["k1"], "b": ["other"]}), two) is not None
