@@ -80,23 +80,27 @@ STATED_STEP_S = 1.0
 
 
 def choose(results: dict[str, dict], max_compute: float = 0.5) -> tuple[str | None, dict]:
-    """The default: among the non-full strategies whose mean compute is at most `max_compute` on every source,
-    the one whose worst source is best, measured as the gap of its mean tau to that source's noise ceiling
-    (the full strategy's tau, which is the ceiling measured the same way); ties by lower mean compute. Returns
-    (spec, {spec: {"worst_gap", "worst_source", "compute"}})."""
-    specs = [s["strategy"] for s in next(iter(results.values()))["strategies"]]
+    """The default: among the non-full strategies whose compute, averaged over the sources, is at most
+    `max_compute` (an adaptive rule may spend more where it cannot tell the datasets apart), the one whose worst
+    source is best, measured as the gap of its mean tau to that source's noise ceiling (the full strategy's
+    tau, the ceiling measured the same way); ties by lower mean compute. A strategy not replayable on a source
+    (its rungs not recorded there) is judged on the others. Returns (spec, {spec: {"worst_gap",
+    "worst_source", "compute" (the most on one source), "mean_compute"}})."""
+    specs = list(dict.fromkeys(s["strategy"] for r in results.values() for s in r["strategies"]))
     table = {}
     for spec in specs:
         gaps, computes = {}, []
         for source, r in results.items():
             by = {s["strategy"]: s for s in r["strategies"]}
+            if spec not in by:                       # not replayable there (rungs not recorded)
+                continue
             ceiling = by["full"]["kendall_tau"]["mean"] if "full" in by else 1.0
             gaps[source] = by[spec]["kendall_tau"]["mean"] - ceiling
             computes.append(by[spec]["compute_fraction"]["mean"])
         worst = min(gaps, key=gaps.get)
         table[spec] = {"worst_gap": gaps[worst], "worst_source": worst, "compute": max(computes),
                        "mean_compute": sum(computes) / len(computes)}
-    eligible = [s for s in specs if s != "full" and table[s]["compute"] <= max_compute]
+    eligible = [s for s in specs if s != "full" and table[s]["mean_compute"] <= max_compute]
     if not eligible:
         return None, table
     return max(eligible, key=lambda s: (round(table[s]["worst_gap"], 3), -table[s]["mean_compute"])), table
@@ -135,6 +139,7 @@ def _cell(entry: dict, pct: bool = False) -> str:
 def replay_main(args) -> int:
     from orchestrator.results.curves import read_curves
     from orchestrator.results.families import FAMILIES, family_curves
+    from orchestrator.planning.segments import segment_iterations
     from orchestrator.results.strategies import parse_strategy, simulate
     strategies = [(s, parse_strategy(s)) for s in GRID]
     sources = {f: family_curves(f, seed=args.seed, replicates=args.replicates) for f in FAMILIES}
@@ -143,11 +148,17 @@ def replay_main(args) -> int:
         sources[f"{sets[0].experiment} ({Path(path).name})"] = sets
     results = {}
     for name, sets in sources.items():
-        r = simulate(strategies, sets, top=3, slots=args.slots)
+        recorded = sorted(set.intersection(*(set(c.fractions()) for c in sets)))
+        iters = sets[0].iters
+        points = {round(x * iters) for x in recorded}
+        # a strategy whose rungs the source did not record (in every replicate) cannot be replayed on it: n/a
+        fits = [(spec, st) for spec, st in strategies
+                if set(segment_iterations(st.fractions(recorded), iters)) <= points]
+        r = simulate(fits, sets, top=3, slots=args.slots)
         results[name] = r
         c = r["noise_ceiling"]
         print(f"\n== {name}: {len(sets)} replicate(s), {len(sets[0].datasets)} datasets, {sets[0].iters} "
-              f"iterations, recorded at {', '.join(f'{x:g}' for x in sets[0].fractions())}; noise ceiling tau "
+              f"iterations, recorded at {', '.join(f'{x:.3g}' for x in recorded)}; noise ceiling tau "
               f"{_cell(c['kendall_tau']) if c else 'unknown'}, top-3 {_cell(c['top_k_recall']) if c else '-'}")
         print(f"{'strategy':<46}{'compute':>16}{'span':>6}{'tau':>19}{'top-3':>19}{'regret':>21}")
         for s in r["strategies"]:
@@ -163,8 +174,9 @@ def replay_main(args) -> int:
     for spec, _ in strategies:
         cells = []
         for n in names:
-            s = next(x for x in results[n]["strategies"] if x["strategy"] == spec)
-            cells.append(f"{s['kendall_tau']['mean']:.2f}/{100 * s['compute_fraction']['mean']:.0f}%")
+            s = next((x for x in results[n]["strategies"] if x["strategy"] == spec), None)
+            cells.append("n/a" if s is None else
+                         f"{s['kendall_tau']['mean']:.2f}/{100 * s['compute_fraction']['mean']:.0f}%")
         t = table[spec]
         print(f"{spec:<46}" + "".join(f"{c:>14}" for c in cells) +
               f"  {short[t['worst_source']]} ({t['worst_gap']:+.2f})")
@@ -173,13 +185,14 @@ def replay_main(args) -> int:
     for cap in (0.2, 0.4, 0.6, 0.8):
         best, _ = choose(results, cap)
         print(f"  <= {100 * cap:.0f} %: " + (f"{best} (worst gap {table[best]['worst_gap']:+.2f} on "
-                                             f"{table[best]['worst_source']}, compute at most "
+                                             f"{table[best]['worst_source']}, compute "
+                                             f"{100 * table[best]['mean_compute']:.0f} % on average, at most "
                                              f"{100 * table[best]['compute']:.0f} %)" if best else "none"))
     print(f"\ndefault by the rule (best worst-case gap to the ceiling at <= {100 * args.max_compute:.0f} % compute "
-          f"on every source): "
+          f"on average over the sources): "
           f"{chosen} (worst gap {table[chosen]['worst_gap']:+.2f} on {table[chosen]['worst_source']}, compute "
           f"{100 * table[chosen]['mean_compute']:.0f} % on average, at most {100 * table[chosen]['compute']:.0f} %)"
-          if chosen else f"\nno strategy within {100 * args.max_compute:.0f} % compute on every source")
+          if chosen else f"\nno strategy within {100 * args.max_compute:.0f} % compute on average")
     step, where = step_time(args)
     full_h = PAPER["datasets"] * PAPER["iters"] * step / 3600
     print(f"\npaper scale ({PAPER['datasets']} datasets x {PAPER['iters']:,} iterations x batch {PAPER['batch']}, "
@@ -188,7 +201,14 @@ def replay_main(args) -> int:
     if chosen:
         share = table[chosen]["mean_compute"]
         print(f"  {chosen}: {share * full_h:,.1f} GPU-hours ({100 * share:.0f} % of the iterations, its mean over "
-              f"the sources above; at most {100 * table[chosen]['compute'] * full_h / 100:,.1f})")
+              f"the sources above; {table[chosen]['compute'] * full_h:,.1f} on its most expensive source)")
+        for name, r in results.items():
+            if name not in FAMILIES:
+                by = {x["strategy"]: x for x in r["strategies"]}
+                if chosen in by:
+                    c = by[chosen]["compute_fraction"]["mean"]
+                    print(f"  {chosen} at the share it spent on {name}: {c * full_h:,.1f} GPU-hours "
+                          f"({100 * c:.0f} %)")
     if args.figure:
         from orchestrator.report.figures import _save, frontier_figure
         key = args.figure_source or names[-1]
