@@ -137,7 +137,7 @@ def render_cell(c: Cell, align: str, data: ReportData) -> str:
         inner = f'<a href="#{node_id(c.origin)}">{inner}</a>'
     if c.interval is not None:
         lo, hi = c.interval
-        inner += f' <span class="ci">[{Cell(value=lo).number()}, {Cell(value=hi).number()}]</span>'
+        inner += f' <span class="ci">[{Cell(value=lo, digits=c.digits).number()}, {Cell(value=hi, digits=c.digits).number()}]</span>'
     if c.mark:
         inner += escape(c.mark)
     attrs = [f'data-sort="{escape(_sort_key(c))}"', f'style="text-align:{_ALIGN.get(align, "left")}"']

@@ -63,7 +63,7 @@ def cell(c: Cell) -> str:
         out = f"\\textcolor{{{_COLORS[c.color]}}}{{{out}}}"
     if c.interval is not None:
         lo, hi = c.interval
-        out += f" {{\\scriptsize [{Cell(value=lo).number()}, {Cell(value=hi).number()}]}}"
+        out += f" {{\\scriptsize [{Cell(value=lo, digits=c.digits).number()}, {Cell(value=hi, digits=c.digits).number()}]}}"
     if c.mark:
         out += "".join(_MARKS.get(m, escape(m)) for m in c.mark)
     return out

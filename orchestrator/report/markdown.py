@@ -38,7 +38,7 @@ def cell(c: Cell) -> str:
         out += _COLOR_MARK[c.color]
     if c.interval is not None:
         lo, hi = c.interval
-        out += f" [{Cell(value=lo).number()}, {Cell(value=hi).number()}]"
+        out += f" [{Cell(value=lo, digits=c.digits).number()}, {Cell(value=hi, digits=c.digits).number()}]"
     if c.mark:
         out += escape(c.mark)
     return out
