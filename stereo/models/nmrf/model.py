@@ -124,7 +124,8 @@ class NMRF(nn.Module):
         chosen = torch.gather(coarse[-1], dim=-1, index=best).squeeze(-1) * 2
         H, W = chosen.shape[-2:]
         blocks = chosen.view(B, H // 4, 4, W // 4, 4).permute(0, 1, 3, 2, 4).reshape(B, H // 4, W // 4, 16)
-        start = torch.median(blocks, dim=-1)[0].detach()
+        # the lower median of the 16 (torch.median's), as the 8th smallest: ONNX has top-k but no median
+        start = blocks.topk(8, dim=-1, largest=False).values[..., -1].detach()
         emb = self.refinement(start, self.concatconv(f1[1]), self.concatconv(f2[1]), self.gw(f1[1]),
                               self.gw(f2[1]))
         h4, w4 = f1[1].shape[-2:]
