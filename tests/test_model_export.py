@@ -1,9 +1,11 @@
-"""`orchestrate models export`: ONNX files that onnxruntime (CPU) runs to PyTorch's output within 1e-3 px on the
-reference crop (LightStereo S/M/L/LX under upstream's weight rule), with height and width dynamic; TorchScript; and
-bad input (a size not a multiple of the divisor, a checkpoint of another model, not a checkpoint) exiting 2 in
+"""`orchestrate models export`: ONNX files that onnxruntime (CPU) runs to PyTorch's output on the reference crop
+(LightStereo S/M/L/LX under upstream's weight rule) within 1e-3 px for S and M, and within PyTorch's own float32
+spread across CPUs for L and LX (see TOLERANCE_PX), with height and width dynamic; TorchScript; and bad input (a size
+not a multiple of the divisor, a checkpoint of another model, not a checkpoint, an operator ONNX lacks) exiting 2 in
 one line with nothing written."""
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -13,17 +15,30 @@ import torch
 from openstereo_reference import apply_rule, reference_inputs, reference_output
 from orchestrator.cli import main
 from stereo.models import create_model, save_checkpoint
+from stereo.models.export import onnx_session
 
 TINY = dict(max_disp=32, stem=8, feat=16, width=8)
-# onnxruntime vs PyTorch, float32 (different kernels, so different summation orders) on outputs of ~150 px under the
-# weight rule: measured on the reference crop S 2.2e-4, M 5.4e-4, L 1.2e-3 px (8e-6 relative); LX's own two-size
-# check stayed under the export's 1e-2 px limit but over 1e-3.
-TOLERANCE_PX = {"s": 1e-3, "m": 1e-3, "l": 2e-3, "lx": 1e-2}
-ort = pytest.importorskip("onnxruntime", reason="the onnx extra (pip install '.[onnx]')")
+# onnxruntime and PyTorch compute in float32 with other kernels (other summation orders): their outputs (~10-175 px
+# under the weight rule) differ by rounding, not by how ops are lowered. Measured on the reference crop, max |diff| px
+# (AMD EPYC with AVX-512, torch 2.13.0, onnxruntime 1.32.0 with the default session settings `onnx_session` uses,
+# PyTorch on 1 thread; "AVX2": PyTorch under ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2, the path an AVX2-only
+# CPU takes; "f64": the same network in float64, the exact output up to float64 rounding):
+#            ORT-PT    PT(AVX2)-PT   ORT-PT(AVX2)   ORT-f64   PT-f64   PT(AVX2)-f64
+#   S        2.2e-4    1.6e-4        2.4e-4         1.7e-4    1.0e-4   2.3e-4
+#   M        5.4e-4    7.2e-4        4.1e-4         4.0e-4    4.0e-4   4.3e-4
+#   L        1.22e-3   1.17e-3       1.65e-3        9.0e-4    7.8e-4   1.05e-3
+#   LX       1.64e-3   2.16e-3       2.27e-3        1.48e-3   1.31e-3  1.94e-3
+# Every ORT graph-optimisation level gives the same size (ORT_DISABLE_ALL / ORT_ENABLE_BASIC: S 1.7e-4 / 1.9e-4,
+# M 4.7e-4 / 3.7e-4, L 1.02e-3 / 1.28e-3, LX 1.59e-3 / 1.95e-3). S and M meet the issue's 1e-3. For L and LX PyTorch
+# against itself on the AVX2 path already differs by more than 1e-3, so 1e-3 cannot hold on every x86-64 CPU: their
+# tolerance is the largest spread measured (ORT against AVX2 PyTorch), rounded up. onnxruntime is as close to the
+# exact output as PyTorch's float32 is, so the same tolerance holds for ORT against the float64 run.
+TOLERANCE_PX = {"s": 1e-3, "m": 1e-3, "l": 2e-3, "lx": 3e-3}
+pytest.importorskip("onnxruntime", reason="the onnx extra (pip install '.[onnx]')")
 
 
 def _ort_run(path, left, right):
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    session = onnx_session(path)                          # the export's own check runs with these settings
     assert [i.name for i in session.get_inputs()] == ["left", "right"]
     shapes = [i.shape for i in session.get_inputs()]
     assert all(isinstance(s[2], str) and isinstance(s[3], str) for s in shapes), shapes   # H, W symbolic
@@ -58,7 +73,12 @@ def test_lightstereo_onnx_equals_pytorch_on_the_reference_crop(tmp_path, capsys,
         got = _ort_run(out, left.numpy(), right.numpy())
         diff = float(np.abs(got - ours).max())
         print(f"{name}: onnxruntime vs PyTorch on the reference crop: max |diff| {diff:.3g} px")
-        assert got.shape == (1, 1, 256, 512) and diff <= tol           # float32 reassociation in onnxruntime
+        assert got.shape == (1, 1, 256, 512) and diff <= tol           # float32 rounding (TOLERANCE_PX)
+        with torch.no_grad():
+            exact = copy.deepcopy(model).double()(left.double(), right.double()).numpy()
+        ort_error, torch_error = float(np.abs(got - exact).max()), float(np.abs(ours - exact).max())
+        print(f"{name}: max |diff| to float64: onnxruntime {ort_error:.3g} px, PyTorch float32 {torch_error:.3g} px")
+        assert ort_error <= tol                                         # accurate, not only close to PyTorch
         # upstream's own output under the same weights is met as closely as PyTorch meets it
         assert np.abs(got[0, 0] - reference_output(stem)).max() <= np.abs(ours[0, 0] - reference_output(stem)).max() + tol
         # dynamic: another multiple of 32 (the batch is fixed at 1)

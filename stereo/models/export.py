@@ -34,7 +34,8 @@ from stereo.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 DEFAULT_DIVISOR = 32
 MAX_BLOCKS = 256                 # dynamic sizes up to 256 × divisor px per side (8192 px for /32)
-CHECK_TOLERANCE_PX = 1e-2        # an export whose output differs more from PyTorch's is removed, not kept
+CHECK_TOLERANCE_PX = 1e-2        # an export whose output differs more from PyTorch's is removed, not kept: a
+# few times float32's spread (LightStereo-LX: 1.6e-3 px against PyTorch; PyTorch on AVX2 against AVX-512 2.2e-3)
 ONNX_EXTRA = "pip install 'stereo-anything-orchestrator[onnx]' (onnx, onnxruntime, onnxscript)"
 
 
