@@ -119,7 +119,9 @@ class SwinStage(nn.Module):
 
     def forward(self, x: torch.Tensor, H: int, W: int):
         ws = self.window
-        Hp, Wp = -(-H // ws) * ws, -(-W // ws) * ws      # ceil in integers (torch.export-friendly)
+        # ceil to whole windows in non-negative integers: no symbolic math.ceil for torch.export, and no floor
+        # division of a negative number, which ONNX's integer Div (truncating) would round the other way
+        Hp, Wp = (H + ws - 1) // ws * ws, (W + ws - 1) // ws * ws
         mask = shifted_window_region_mask((Hp, Wp), (ws, ws), self.shift, SWIN_MASK_FILL, x.device)
         for block in self.blocks:
             x = block(x, H, W, mask)
