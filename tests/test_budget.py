@@ -307,3 +307,27 @@ def test_a_budgeted_ranking_never_passes_for_the_full_one(tmp_path, capsys):
     assert "no full ranking of the current fine-tunes is stored" in capsys.readouterr().err
     used = _run_json([*other, "mix", "--up-to", "1", "--no-run", "--quiet", "--json"], capsys)
     assert (used["ranking_id"], used["ranking_strategy"]) == (alone["ranking_id"], "halving")
+
+
+def test_a_live_budgeted_run_starts_one_executor_for_all_its_observations(tmp_path, monkeypatch, capsys):
+    # each observation (a rung, the final stretch) is one `execute`; they share one executor, so the local fork
+    # server warms up once per ranking instead of once per rung, and it is closed when the walk ends
+    from orchestrator.results import budget
+    from orchestrator.running import scheduler
+    made, real = [], budget.create_executor
+
+    def counting(config, **kwargs):
+        made.append(real(config, **kwargs))
+        return made[-1]
+
+    def refused(config, **kwargs):
+        raise AssertionError("an observation created an executor of its own")
+
+    monkeypatch.setattr(budget, "create_executor", counting)
+    monkeypatch.setattr(scheduler, "create_executor", refused)
+    at = tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, extra={"evaluation": {"at": [0.5, 1.0]}})
+    out = _run_json(["--config", str(at), "--results", str(tmp_path / "r"), "rank", "--budget", "halving",
+                     "--keep", "1", "--eta", "100", "--quiet", "--json"], capsys)
+    assert [s["iteration"] for s in out["rungs"]] == [2]     # two observations: the rung, then the rest
+    assert len(made) == 1
+    assert made[0]._fork is None and all(j.done() for j in made[0]._jobs.values())   # closed at the end

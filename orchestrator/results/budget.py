@@ -23,9 +23,11 @@ from orchestrator.results.ranking import rank
 from orchestrator.results.stored import measured_candidates
 from orchestrator.results.strategies import (Asha, Halving, _check, budget_figures, parse_strategy, budget_ranking, drive,  # noqa: F401
                                              fidelity, halving_fractions, halving_step, keep_count)
+from orchestrator.running.executors import create_executor
 from orchestrator.running.scheduler import execute, summarize
 from orchestrator.running.states import reset_nodes
 from orchestrator.stats import kendall_tau  # noqa: F401  (budget's callers read it here)
+from orchestrator.store import DONE
 
 STRATEGIES = ("full", "halving", "asha")
 
@@ -97,6 +99,15 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
     fixed = pretrained + [e.key for key in pretrained for e in evaluations_of(plan, key)]
     by_name = {ds.name: ds for ds in config.train}
     code = 0
+    # one executor for the whole walk, created when an observation first has something to run: its warm worker
+    # (the local fork server) starts once per ranking, not at every rung (ASHA observes many times)
+    own = executor is None
+    shared = {"executor": executor}
+
+    def the_executor():
+        if shared["executor"] is None:
+            shared["executor"] = create_executor(config)
+        return shared["executor"]
 
     def trained_key(name: str, n: int) -> str:
         return singles[name].key if n == iters else segment_key(singles[name].key, n)
@@ -108,15 +119,21 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
             key = trained_key(name, n)
             keys += [key] + [e.key for e in evaluations_of(plan, key)]
         sub = subplan(plan, fixed + keys)
+        states = store.states(list(sub.nodes))
+        todo = rerun or retry_failed or any(states.get(k) != DONE for k in sub.nodes)
         report = execute(config, store, sub, experiment_id, retry_failed=retry_failed, display=display,
-                         executor=executor)
+                         executor=the_executor() if todo else shared["executor"])
         if display:
             summarize(report, sub)
         code = max(code, report.exit_code)
         return [read_standing(store, config, by_name[name], trained_key(name, n), n, iters) for name in names]
 
-    outcome = drive(strategy, [ds.name for ds in config.train], iters, benchmarks, observe, config.evaluation.at,
-                    slots=slots)
+    try:
+        outcome = drive(strategy, [ds.name for ds in config.train], iters, benchmarks, observe,
+                        config.evaluation.at, slots=slots)
+    finally:
+        if own and shared["executor"] is not None:
+            shared["executor"].close()
     if display:
         for step in outcome.steps:
             if step["stopped"]:

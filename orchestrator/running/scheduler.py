@@ -72,6 +72,7 @@ class Scheduler:
         self.store = store
         self._executor = executor if isinstance(executor, Executor) else None
         self._make_executor = None if isinstance(executor, Executor) else executor
+        self._hooked = False
         self.runs_dir = Path(runs_dir)
         self.owner = owner or new_owner()
         self.lease = lease_seconds
@@ -96,13 +97,22 @@ class Scheduler:
         """The executor, created on first need (a run with nothing to do starts no worker)."""
         if self._executor is None:
             self._executor = self._make_executor()
+        if not self._hooked:
+            self._hooked = True
             hooks = getattr(self._executor, "resubmit_hooks", None)
             if hooks is not None:  # a job submitted again (Slurm requeue) has a new id: keep the node's current
-                hooks.append(lambda job: self.store.set_job(job.task.key, self.owner, job.job_id,
-                                                            self._stored_run_dir(job.task.run_dir)))
+                hooks.append(self._resubmitted)
         return self._executor
 
+    def _resubmitted(self, job: Job) -> None:
+        self.store.set_job(job.task.key, self.owner, job.job_id, self._stored_run_dir(job.task.run_dir))
+
     def close(self) -> None:
+        """Close the executor this scheduler created; one it was given (shared by several runs: a budgeted
+        ranking's observations) stays open, without this scheduler's hooks."""
+        hooks = getattr(self._executor, "resubmit_hooks", None)
+        if hooks is not None and self._resubmitted in hooks:
+            hooks.remove(self._resubmitted)
         if self._executor is not None and self._make_executor is not None:
             self._executor.close()
 
