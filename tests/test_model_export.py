@@ -121,6 +121,19 @@ def test_an_operator_without_an_onnx_equivalent_exits_2_naming_it(tmp_path, caps
     assert sorted(p.name for p in tmp_path.iterdir()) == ["toy.pt"]
 
 
+@pytest.mark.parametrize("no_check", [False, True])
+def test_nmrf_onnx_export_is_refused_up_front_in_one_line(tmp_path, capsys, no_check):
+    """NMRF-SwinT's ONNX graph converts but does not reproduce PyTorch (up to 272 px off): refused before the
+    checkpoint is read or anything is written, with or without --no-check."""
+    ckpt = tmp_path / "nmrf.pt"
+    ckpt.write_bytes(b"")
+    args = ["models", "export", "nmrf-swint", "--checkpoint", str(ckpt), "--format", "onnx"]
+    assert main(args + (["--no-check"] if no_check else [])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nmrf-swint cannot be exported as onnx: onnxruntime's output differs" in err[0], err
+    assert list(tmp_path.iterdir()) == [ckpt]
+
+
 @pytest.mark.parametrize("case", ["size", "other-model", "not-a-checkpoint"])
 def test_bad_input_exits_2_in_one_line_and_writes_nothing(tmp_path, capsys, case):
     torch.manual_seed(0)

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from stereo.errors import ModelError
-from stereo.export_formats import DEFAULT_SIZE, FORMATS, SUFFIX
+from stereo.export_formats import DEFAULT_SIZE, FORMATS, SUFFIX, export_refusal
 from stereo.models.checkpoint import load_model
 from stereo.transforms import IMAGENET_MEAN, IMAGENET_STD
 
@@ -219,6 +219,9 @@ def export_model(model: nn.Module, fmt: str, out: str | Path, height: int = DEFA
     if out.is_dir():
         raise ModelError(f"--out {out} is a folder; name the file to write")
     name = getattr(model, "model_name", type(model).__name__)
+    refusal = export_refusal(name, fmt)
+    if refusal:
+        raise ModelError(refusal)
     net = DisparityNet(model)
     example = example_pair(height, width)
     metadata = {"model": name, "model_args": json.dumps(getattr(model, "model_args", {}), sort_keys=True),
@@ -256,6 +259,9 @@ def export_checkpoint(model_name: str, checkpoint: str | Path, fmt: str, out: st
     with the format's suffix."""
     if fmt not in FORMATS:
         raise ModelError(f"export format {fmt!r} unknown; choose {' or '.join(FORMATS)}")
+    refusal = export_refusal(model_name, fmt)
+    if refusal:
+        raise ModelError(refusal)
     checkpoint = Path(checkpoint)
     target = Path(out) if out else checkpoint.with_suffix(SUFFIX[fmt])
     if target.resolve() == checkpoint.resolve():
