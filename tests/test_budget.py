@@ -331,3 +331,25 @@ def test_a_live_budgeted_run_starts_one_executor_for_all_its_observations(tmp_pa
     assert [s["iteration"] for s in out["rungs"]] == [2]     # two observations: the rung, then the rest
     assert len(made) == 1
     assert made[0]._fork is None and all(j.done() for j in made[0]._jobs.values())   # closed at the end
+
+
+def test_a_budgeted_run_with_seed_replicates_says_it_decides_on_replicate_0(tmp_path, capsys):
+    """With `replicates: 2`, a budgeted rank trains replicate 0 only and says so on stderr; its stored basis
+    claims no replicates, so it never passes for a ranking over replicate means."""
+    cfg = tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, extra={"evaluation": {"at": [0.5, 1.0]},
+                                                                      "replicates": 2})
+    capsys.readouterr()
+    assert main(["--config", str(cfg), "rank", "--budget", "halving", "--keep", "1", "--eta", "100", "--quiet",
+                 "--json"]) == 0
+    captured = capsys.readouterr()
+    halved = json.loads(captured.out)
+    assert "rank --budget halving: decides on seed replicate 0 only (replicates: 2" in captured.err
+    assert "replicates" not in halved["basis"]
+    store = Store(f"sqlite:///{tmp_path / 'results' / 'experiments.db'}")
+    try:
+        planner = Planner(load_config(cfg))
+        base = planner.pretrain()
+        replicate_1 = [node.key for _, nodes in planner.replicates(base) for node in nodes.values()]
+        assert replicate_1 and all(store.node(k) is None for k in replicate_1)    # nothing of replicate 1 ran
+    finally:
+        store.close()

@@ -78,8 +78,13 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     from orchestrator.planning.plan import plan_rank
     from orchestrator.results import budget
     from orchestrator.results.current import ranked_nodes, ranking_basis, replicate_keys
-    if getattr(args, "budget", "full") != "full":
+    budgeted = getattr(args, "budget", "full") != "full"
+    if budgeted:
         strategy = budget.live_strategy(args.budget, config, eta=args.eta, keep=args.keep)
+        if config.replicates > 1:  # said, not hidden: the strategy observes one training run per dataset
+            print(f"rank --budget {args.budget}: decides on seed replicate 0 only (replicates: {config.replicates} "
+                  "is not yet trained under a budget); `rank` without --budget ranks the replicate means",
+                  file=sys.stderr)
         planned = plan_rank(config, strategy.fractions(config.evaluation.at))
         code, outcome = budget.run_strategy(config, store, experiment_id, planned, strategy,
                                             retry_failed=args.retry_failed, rerun=args.rerun,
@@ -95,7 +100,8 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         finetunes = ranked_nodes(outcome["entries"], outcome["failures"])
     # the basis says how the ranking was made: a budgeted one never passes for a full one (results.current)
     outcome["basis"] = ranking_basis(planner, finetunes, outcome["budget"]["strategy"], outcome["entries"],
-                                     outcome["failures"], replicates=replicate_keys(planner.replicates(base)),
+                                     outcome["failures"],
+                                     replicates=None if budgeted else replicate_keys(planner.replicates(base)),
                                      noise_ceiling=outcome.get("noise_ceiling"))
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
                                    basis=outcome["basis"])
