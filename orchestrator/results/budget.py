@@ -21,7 +21,7 @@ from orchestrator.planning.segments import evaluations_of, segment_key, subplan
 from orchestrator.results.curves import Standing, read_standing, stored_fractions  # noqa: F401 (the budget's own)
 from orchestrator.results.ranking import rank
 from orchestrator.results.stored import measured_candidates
-from orchestrator.results.strategies import (Asha, Halving, _check, budget_figures, parse_strategy, budget_ranking, drive,  # noqa: F401
+from orchestrator.results.strategies import (_check, budget_figures, parse_strategy, budget_ranking, drive,  # noqa: F401
                                              fidelity, halving_fractions, halving_step, keep_count)
 from orchestrator.running.executors import create_executor
 from orchestrator.running.scheduler import execute, summarize
@@ -29,14 +29,12 @@ from orchestrator.running.states import reset_nodes
 from orchestrator.stats import kendall_tau  # noqa: F401  (budget's callers read it here)
 from orchestrator.store import DONE
 
-STRATEGIES = ("full", "halving", "asha")
-
 
 def live_strategy(spec: str, config, *, eta: float = 3.0, keep: int = 3):
     """The strategy `rank --budget SPEC` runs: `strategies.parse_strategy(SPEC)` (`halving`, `asha`,
     `extrapolate:rungs=0.2/0.5`, `topk:k=5,f=0.2`, ...; StereoError naming an unknown name or parameter). A bare
     name takes `eta` and `keep` from `--eta`/`--keep` where the strategy has them, and halving the
-    configuration's seed, as `run_halving` does."""
+    configuration's seed."""
     strategy = parse_strategy(spec)
     if ":" not in spec:
         fields = vars(strategy)
@@ -61,28 +59,6 @@ def full_order(store, config, planner, singles) -> list[str] | None:
 
 
 # ------------------------------------------------------------------------------------------------ the run
-
-def run_halving(config, store, experiment_id: int, planned, *, keep: int = 3, eta: float = 3.0, seed: int = 0,
-                retry_failed: bool = False, rerun=(), display: bool = True, n_boot: int = 1000,
-                level: float = 0.95, executor=None) -> tuple[int, dict]:
-    """Successive halving over the rank plan `planned` (planned with the rungs' fractions); returns
-    (exit code, {"entries", "failures", "budget", "rungs", "fidelity"}). The rule and its walk over the rungs
-    are `strategies.Halving` and `strategies.drive`, the code `budget simulate` replays."""
-    strategy = Halving(eta=eta, keep=keep, rungs=tuple(rungs(config, eta)), confidence=True, level=level,
-                       n_boot=n_boot, seed=seed)
-    return run_strategy(config, store, experiment_id, planned, strategy, retry_failed=retry_failed, rerun=rerun,
-                        display=display, executor=executor, top=keep)
-
-
-def run_asha(config, store, experiment_id: int, planned, *, keep: int = 3, eta: float = 3.0, slots: int = 1,
-             retry_failed: bool = False, rerun=(), display: bool = True, executor=None) -> tuple[int, dict]:
-    """Asynchronous successive halving over the rank plan (planned with the rungs' fractions): `strategies.Asha`
-    driven by `strategies.drive_async` on `slots` slots, the code `budget simulate --strategy asha --slots N`
-    replays. The segments running side by side in its schedule are trained in one `execute`."""
-    strategy = Asha(eta=eta, keep=keep, rungs=tuple(rungs(config, eta)))
-    return run_strategy(config, store, experiment_id, planned, strategy, retry_failed=retry_failed, rerun=rerun,
-                        display=display, executor=executor, top=keep, slots=slots)
-
 
 def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_failed: bool = False, rerun=(),
                  display: bool = True, executor=None, top: int = 3, slots: int = 1) -> tuple[int, dict]:

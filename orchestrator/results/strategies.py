@@ -3,7 +3,7 @@
 A strategy names the fractions at which it decides (`fractions`) and, at each, which datasets to stop (`stop`,
 given every alive dataset's `Standing` there and the earlier standings of each, `history`). `drive` walks the rungs: it asks `observe(iteration, names)` for
 the standings of the datasets still alive, applies the rule, and finally observes the survivors at the full
-schedule. The live `rank --budget halving` (`orchestrator.results.budget.run_halving`) observes by training and
+schedule. The live `rank --budget STRATEGY` (`orchestrator.results.budget.run_strategy`) observes by training and
 evaluating the segments; `replay` (what `budget simulate` runs) observes by looking the points up in recorded
 curves (`orchestrator.results.curves.CurveSet`). Both call `drive` with the same strategy object, so what a
 replay says is what a run does.
