@@ -333,23 +333,74 @@ def test_a_live_budgeted_run_starts_one_executor_for_all_its_observations(tmp_pa
     assert made[0]._fork is None and all(j.done() for j in made[0]._jobs.values())   # closed at the end
 
 
-def test_a_budgeted_run_with_seed_replicates_says_it_decides_on_replicate_0(tmp_path, capsys):
-    """With `replicates: 2`, a budgeted rank trains replicate 0 only and says so on stderr; its stored basis
-    claims no replicates, so it never passes for a ranking over replicate means."""
-    cfg = tiny_experiment(tmp_path, iters=4, benchmarks=BENCH, extra={"evaluation": {"at": [0.5, 1.0]},
-                                                                      "replicates": 2})
+def _epe_means(store, node_key: str, benchmarks) -> dict[str, float]:
+    """{benchmark: stored end-point error} of a trained node's evaluations, straight from the store."""
+    return {e.benchmark: e.metrics["epe"] for e in store.evaluations(model_keys=[node_key]) if e.benchmark in benchmarks}
+
+
+@pytest.mark.slow
+def test_a_budgeted_run_with_seed_replicates_decides_on_their_means_and_its_replay_agrees(tmp_path, capsys):
+    """With `replicates: 2`, `rank --budget` trains both replicates of every alive dataset to the rung and decides
+    on the mean over them (checked by hand from the stored evaluations), counts both replicates' compute, records
+    the replicate keys in the basis; after the full ranking `budget simulate` replays the same decisions on the
+    replicate means, for the plain and the confidence rule."""
+    import yaml
+    from orchestrator.results.current import replicate_keys
+    cfg = tiny_experiment(tmp_path, iters=4, train=("alpha", "beta", "gamma"), benchmarks=BENCH,
+                          extra={"evaluation": {"at": [0.5, 1.0]}, "replicates": 2})
+    data = yaml.safe_load(cfg.read_text())
+    for b in data["benchmarks"]:     # the end-point error moves with every iteration (no ties)
+        b["metric"] = "epe"
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    bench = [bid for _, bid in BENCH]
+    spec = "halving:confidence=no,keep=1,eta=100"
+    base = ["--config", str(cfg)]
     capsys.readouterr()
-    assert main(["--config", str(cfg), "rank", "--budget", "halving", "--keep", "1", "--eta", "100", "--quiet",
-                 "--json"]) == 0
+    assert main([*base, "rank", "--budget", spec, "--quiet", "--json"]) == 0
     captured = capsys.readouterr()
-    halved = json.loads(captured.out)
-    assert "rank --budget halving: decides on seed replicate 0 only (replicates: 2" in captured.err
-    assert "replicates" not in halved["basis"]
+    live = json.loads(captured.out)
+    assert "replicate 0 only" not in captured.err
+    planner = Planner(load_config(cfg))
+    pre = planner.pretrain()
+    runs = {ds.name: [planner.finetune(ds, pre, replicate=r) for r in (0, 1)] for ds in planner.config.train}
     store = Store(f"sqlite:///{tmp_path / 'results' / 'experiments.db'}")
     try:
-        planner = Planner(load_config(cfg))
-        base = planner.pretrain()
-        replicate_1 = [node.key for _, nodes in planner.replicates(base) for node in nodes.values()]
-        assert replicate_1 and all(store.node(k) is None for k in replicate_1)    # nothing of replicate 1 ran
+        def hand_mean(name: str, n: int) -> float:
+            per = [_epe_means(store, node.key if n == 4 else segment_key(node.key, n), bench) for node in runs[name]]
+            assert all(sorted(p) == sorted(bench) for p in per)        # both replicates evaluated there
+            return float(np.mean([np.mean([p[b] for p in per]) for b in bench]))
+
+        at_rung = {name: hand_mean(name, 2) for name in runs}
+        order = sorted(at_rung, key=lambda d: (at_rung[d], d))
+        (step,) = live["rungs"]
+        assert step["iteration"] == 2 and sorted(step["stopped"]) == sorted(order[1:])    # K = 1 goes on
+        winner = order[0]
+        assert [e["dataset"] for e in live["entries"]] == order
+        assert live["entries"][0]["mean"] == pytest.approx(hand_mean(winner, 4))
+        for e in live["entries"][1:]:
+            assert e["mean"] == pytest.approx(at_rung[e["dataset"]]) and e["fraction_reached"] == 0.5
+            assert [r["replicate"] for r in e["replicates"]] == [0, 1]
+        states = store.states([node.key for nodes in runs.values() for node in nodes])
+        assert all(states.get(runs[winner][r].key) == DONE for r in (0, 1))         # both to the end
+        assert all(states.get(runs[d][1].key) != DONE for d in order[1:])           # the stopped: not
+        assert live["budget"] == {"strategy": "halving", "replicates": 2, "iterations_spent": (4 + 2 + 2) * 2,
+                                  "iterations_full": 3 * 4 * 2, "fraction": 8 / 12}
+        assert live["basis"]["replicates"] == replicate_keys(planner.replicates(pre))
+        assert live["basis"]["replicates"] == {d: [runs[d][1].key] for d in runs}
     finally:
         store.close()
+    # the full ranking, then the replay on the replicate means decides as the live run did
+    assert main([*base, "rank", "--quiet", "--json"]) == 0
+    for budget in ([spec], ["halving", "--keep", "1", "--eta", "100"]):
+        capsys.readouterr()
+        if budget[0] != spec:                  # the confidence rule, live on the now complete store
+            assert main([*base, "rank", "--budget", *budget, "--quiet", "--json"]) == 0
+            live = json.loads(capsys.readouterr().out)
+        replayed = spec if budget[0] == spec else "halving:keep=1,eta=100"
+        assert main([*base, "budget", "simulate", "--strategy", replayed, "--json"]) == 0
+        (s,) = json.loads(capsys.readouterr().out)["strategies"]
+        over = s["over_replicates"]
+        assert over["ranking"] == [e["dataset"] for e in live["entries"]]
+        assert [(r["iteration"], r["k"], r["stopped"]) for r in over["rungs"]] == \
+            [(r["iteration"], r["k"], r["stopped"]) for r in live["rungs"]]
+        assert dict(over["budget"], strategy="halving") == live["budget"]

@@ -13,7 +13,7 @@ from scipy.stats import kendalltau
 from orchestrator.cli import main
 from orchestrator.results.curves import COLUMNS, CurveSet, Standing, curves_frame, read_curves
 from orchestrator.results.strategies import (Asha, Extrapolate, Full, Halving, Hyperband, TopK, full_makespan,
-                                            parse_strategy, power_law_final, replay, simulate)
+                                            halving_step, parse_strategy, power_law_final, replay, simulate)
 from stereo.errors import StereoError
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -236,3 +236,44 @@ def test_budget_simulate_on_a_file_prints_json_and_refuses_bad_input(tmp_path, c
     frame[COLUMNS].to_csv(path, index=False)
     assert main(["budget", "simulate", "--curves", str(path)]) == 2
     assert "line 5: column 'value'" in capsys.readouterr().err
+
+
+def _run(d: str, per_image_mean: float, rep: int, n: int = 30) -> Standing:
+    values = per_image_mean + 0.01 * WIGGLE
+    return Standing(dataset=d, label=d, node=f"{d}#{rep}@{n}", iteration=n, iters=100,
+                    metrics={b: float(values.mean()) for b in BENCH}, per_image={b: values for b in BENCH},
+                    images={b: [f"im{i:02d}" for i in range(20)] for b in BENCH})
+
+
+def test_the_confidence_rule_on_replicate_means_draws_the_replicates_too():
+    # A: both replicates at 1.0; B: 0.5 and 3.5 (mean 2.0), each with almost no image noise. Over the images
+    # alone B is surely worse than A; drawing B's replicates (1 in 4 draws: replicate 0 twice, 0.5) it is not
+    from orchestrator.results.curves import replicate_standing
+    a = replicate_standing([_run("A", 1.0, 0), _run("A", 1.0, 1)], BENCH)
+    b = replicate_standing([_run("B", 0.5, 0), _run("B", 3.5, 1)], BENCH)
+    assert b.metrics == {k: pytest.approx(2.0) for k in BENCH} and b.node == "B#0@30"
+    assert b.per_image["kitti"] == pytest.approx(2.0 + 0.01 * WIGGLE)
+    assert halving_step([a, b], BENCH, keep=1, eta=100) == []
+    # the same means as one run each (no replicates to draw): B is stopped
+    assert halving_step([_run("A", 1.0, 0), _run("B", 2.0, 0)], BENCH, keep=1, eta=100) == ["B"]
+    assert replicate_standing([a.replicates[0]], BENCH) is a.replicates[0]    # one replicate: the run itself
+
+
+def test_the_replay_over_replicate_means_decides_on_the_means_and_counts_every_replicate():
+    # replicate 1 moves C far below A at 30 and B above everyone: the means at 30 are A 3, B 6, C 3.5, ...
+    sets = [_curves(replicate=0), _curves(replicate=1, shift={"C": -3.0, "B": 4.0})]
+    result = simulate([("halving:eta=2,keep=2,confidence=no,rungs=0.3", Halving(eta=2, keep=2, rungs=(0.3,),
+                                                                                confidence=False))], sets)
+    (s,) = result["strategies"]
+    over = s["over_replicates"]
+    # means at 30 (A 3, B 6, C 3.5, D 6, E 2.5, F 7): K = max(2, ceil(6/2)) = 3 go on: E, A, C
+    assert over["rungs"][0]["stopped"] == ["B", "D", "F"]          # by mean, ties (B, D at 6) by name
+    assert over["ranking"][:3] == ["E", "A", "C"] and over["ranking"][3:] == ["B", "D", "F"]
+    assert over["budget"] == {"strategy": "halving:eta=2,keep=2,confidence=no,rungs=0.3", "replicates": 2,
+                              "iterations_spent": (3 * 100 + 3 * 30) * 2 * 2, "iterations_full": 6 * 100 * 2 * 2,
+                              "fraction": 390 / 600}
+    # replicate 0 alone would stop C (5 at 30, below A 3, E 2.5, B 4): the mean is what decided
+    assert "C" in s["replicates"][0]["rungs"][0]["stopped"]
+    # one replicate: no replay over means, and compute as before (no replicates key)
+    (one,) = simulate([("full", Full())], [_curves()])["strategies"]
+    assert "over_replicates" not in one and "replicates" not in one["replicates"][0]["budget"]

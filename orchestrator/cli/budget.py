@@ -41,7 +41,9 @@ Curves: the experiment's own (the store of --config / --results), or --curves FI
   diverging       one dataset looks best up to a third, then diverges and ends worst
 `orchestrate budget families --out DIR` writes them as curve files (the export format, per-image lines).
 Fidelity is against the full ranking of the other replicates' final points where the file has several
-replicates, else of the same replicate's (the JSON's "reference" says which).
+replicates, else of the same replicate's (the JSON's "reference" says which). With several replicates each
+strategy is also replayed on the replicate means ("over_replicates" in the JSON, a table of its own): what
+`rank --budget S` decides with `replicates: N`, compute counting every replicate.
 """
 
 
@@ -186,3 +188,16 @@ def print_simulation(result: dict, stream=None) -> None:
         print(f"{s['strategy']:<28}{_figure(s['compute_fraction'], percent=True):>17}{span:>6}"
               f"{_figure(s['kendall_tau']):>20}{_figure(s['top_k_recall']):>20}{_figure(s['regret'], 3):>23}  {order}",
               file=stream)
+    over = [s for s in result["strategies"] if s.get("over_replicates")]
+    if over:
+        n = over[0]["over_replicates"]["replicates"]
+        print(f"on the means of the {n} replicates (what `rank --budget S` decides with `replicates: {n}`; compute "
+              f"counts every replicate, tau and top-{k} against the same replicates' full ranking):", file=stream)
+        for s in over:
+            o = s["over_replicates"]
+            stopped = {d: x for d, x in o["reached"].items() if x < result["iters"]}
+            order = " > ".join(f"{d}@{stopped[d]}" if d in stopped else d for d in o["ranking"])
+            tau = o["fidelity"]["kendall_tau"]
+            print(f"{s['strategy']:<28}{100 * o['budget']['fraction']:>16.0f}%{100 * o['makespan_fraction']:>5.0f}%"
+                  f"{'-' if tau is None else format(tau, '.2f'):>20}"
+                  f"{o['fidelity']['top_k_overlap'] / (o['fidelity']['top_k'] or 1):>20.2f}{'':>23}  {order}", file=stream)

@@ -42,7 +42,9 @@ def register(subparsers) -> None:
                         "finished its rung, in the order a schedule on --slots slots finishes them); any strategy "
                         "of `budget simulate` with its parameters (NAME:key=value,...: extrapolate:rungs=0.2/0.5, "
                         "topk:k=5,f=0.2, hyperband, halving:eta=2,keep=4), run by the code the simulator "
-                        "replays; `--budget full` later continues the stopped fine-tunes")
+                        "replays; `--budget full` later continues the stopped fine-tunes. With `replicates: N` "
+                        "every seed replicate of a dataset still in the race trains to each rung and the strategy "
+                        "decides on their mean (compute counts all N)")
     p.add_argument("--eta", type=float, default=3.0,
                    help="halving's reduction factor: K = max(--keep, ceil(datasets still running / eta)) and the "
                         "default rungs 1/eta^2, 1/eta (default 3)")
@@ -81,10 +83,6 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
     budgeted = getattr(args, "budget", "full") != "full"
     if budgeted:
         strategy = budget.live_strategy(args.budget, config, eta=args.eta, keep=args.keep)
-        if config.replicates > 1:  # said, not hidden: the strategy observes one training run per dataset
-            print(f"rank --budget {args.budget}: decides on seed replicate 0 only (replicates: {config.replicates} "
-                  "is not yet trained under a budget); `rank` without --budget ranks the replicate means",
-                  file=sys.stderr)
         planned = plan_rank(config, strategy.fractions(config.evaluation.at))
         code, outcome = budget.run_strategy(config, store, experiment_id, planned, strategy,
                                             retry_failed=args.retry_failed, rerun=args.rerun,
@@ -98,10 +96,10 @@ def run_rank(config, store, experiment_id: int, args, planned=None) -> tuple[int
         code, outcome = _run_full(config, store, experiment_id, args, planned)
         planner, base = outcome.pop("planner"), outcome.pop("base")
         finetunes = ranked_nodes(outcome["entries"], outcome["failures"])
-    # the basis says how the ranking was made: a budgeted one never passes for a full one (results.current)
+    # the basis says how the ranking was made: a budgeted one never passes for a full one (results.current);
+    # both record the seed replicates they trained and ranked the means of
     outcome["basis"] = ranking_basis(planner, finetunes, outcome["budget"]["strategy"], outcome["entries"],
-                                     outcome["failures"],
-                                     replicates=None if budgeted else replicate_keys(planner.replicates(base)),
+                                     outcome["failures"], replicates=replicate_keys(planner.replicates(base)),
                                      noise_ceiling=outcome.get("noise_ceiling"))
     ranking_id = store.add_ranking(experiment_id, outcome["entries"], outcome["failures"], source="measured",
                                    basis=outcome["basis"])
@@ -138,8 +136,9 @@ def _run_full(config, store, experiment_id: int, args, planned) -> tuple[int, di
     entries, failures = rank(candidates, benchmarks)
     entries = [dict(e, fraction_reached=1.0) for e in entries]
     sched = config.schedule("finetune")
-    figures = budget_figures("full", {ds.name: sched.iters for ds in config.train}, sched.iters, sched.batch_size)
     replicates = config.replicates
+    figures = budget_figures("full", {ds.name: sched.iters for ds in config.train}, sched.iters, sched.batch_size,
+                             replicates)
     return report.exit_code, {"entries": entries, "failures": failures, "budget": figures, "base": base,
                               "planner": planner, "replicates": replicates,
                               "noise_ceiling": ranking_noise_ceiling(entries, replicates)}
@@ -172,6 +171,7 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
     if config.multi_model:
         print(f"ranked with {config.model.display} (the first configured model)", file=stream)
     partial = any(e.get("fraction_reached", 1.0) < 1 for e in outcome["entries"])
+    spent = outcome.get("budget")
     for e in outcome["entries"]:
         reached = f"  (stopped at {e['fraction_reached']:.0%})" if e.get("fraction_reached", 1.0) < 1 else ""
         spread = (f"  (replicates {e['spread'][0]:.2f}..{e['spread'][1]:.2f})" if e.get("spread") else "")
@@ -181,8 +181,8 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
         print(f"{'x':>4}  {f['dataset']:<24}  not ranked: {f['reason']}", file=stream)
     if outcome.get("replicates", 1) > 1:
         print(f"means over {outcome['replicates']} seed replicates per dataset", file=stream)
-        print(noise_ceiling_line(outcome.get("noise_ceiling")), file=stream)
-    spent = outcome.get("budget")
+        if not spent or spent["strategy"] == "full":   # a budgeted run's means are not all at the full schedule
+            print(noise_ceiling_line(outcome.get("noise_ceiling")), file=stream)
     if spent and (partial or spent["strategy"] != "full"):
         print(f"budget {spent['strategy']}: {spent['iterations_spent']:,} of {spent['iterations_full']:,} "
               f"iterations x batch ({spent['fraction']:.0%})", file=stream)

@@ -19,8 +19,10 @@ def load_budget(store, exp) -> dict | None:
         return None
     sched = ((exp.config or {}).get("schedule") or {}).get("finetune") or {}
     basis = getattr(ranking, "basis", None) or {}
+    # seed replicates the ranking trained (its basis records replicates 1..N-1 per dataset)
+    replicates = 1 + max((len(v) for v in (basis.get("replicates") or {}).values()), default=0)
     return {"entries": list(ranking.entries), "failures": list(ranking.failures or []),
-            "finetunes": dict(basis.get("finetunes") or {}),
+            "finetunes": dict(basis.get("finetunes") or {}), "replicates": replicates,
             "iters": int(sched.get("iters", 0) or 0), "batch": int(sched.get("batch_size", 1) or 1)}
 
 
@@ -31,7 +33,7 @@ def budget_summary(data) -> dict | None:
         return None
     everyone = b["entries"] + b["failures"]
     reached = {e["dataset"]: round(float(e.get("fraction_reached", 1.0)) * b["iters"]) for e in everyone}
-    out = {"budget": budget_figures("halving", reached, b["iters"], b["batch"]), "fidelity": None}
+    out = {"budget": budget_figures("halving", reached, b["iters"], b["batch"], b.get("replicates", 1)), "fidelity": None}
     order = [e["dataset"] for e in b["entries"]]
     singles = [r for r in data.of_ranking_model(data.of_kind("single", imported=False))
                if r.datasets and r.datasets[0] in reached]

@@ -10,6 +10,11 @@ its last mean, marked with the fraction it reached. Segments are keyed by (model
 `rank --budget full` continues each stopped run from where it paused and costs only the remaining iterations.
 Compute is counted as iterations × batch size summed over the fine-tunes; where the full ranking is in the
 store, Kendall's tau and the top-k agreement say how far the budget ranking is from it.
+
+With `replicates: N` (N >= 2) every seed replicate of each alive dataset is trained to each rung, and the
+strategy decides on the dataset's mean over them (`curves.replicate_standing`: the full ranking's mean; the
+confidence rule's bootstrap draws the replicates as well as the images), compute counts all N replicates, and
+the full ranking compared with is the replicate means' (`stored.replicate_candidates`).
 """
 from __future__ import annotations
 
@@ -18,9 +23,10 @@ import sys
 
 from orchestrator.planning.plan import check_runnable
 from orchestrator.planning.segments import evaluations_of, segment_key, subplan
-from orchestrator.results.curves import Standing, read_standing, stored_fractions  # noqa: F401 (the budget's own)
+from orchestrator.results.curves import (Standing, read_standing, replicate_standing,  # noqa: F401 (the budget's own)
+                                         stored_fractions)
 from orchestrator.results.ranking import rank
-from orchestrator.results.stored import measured_candidates
+from orchestrator.results.stored import replicate_candidates
 from orchestrator.results.strategies import (_check, budget_figures, parse_strategy, budget_ranking, drive,  # noqa: F401
                                              fidelity, halving_fractions, halving_step, keep_count)
 from orchestrator.running.executors import create_executor
@@ -51,9 +57,10 @@ def rungs(config, eta: float) -> list[float]:
 
 # ------------------------------------------------------------------------------------------------ the store
 
-def full_order(store, config, planner, singles) -> list[str] | None:
-    """The full-budget ranking's order when every fine-tune and its evaluations are in the store, else None."""
-    entries, failures = rank(measured_candidates(store, config, planner, singles),
+def full_order(store, config, planner, base, singles) -> list[str] | None:
+    """The full-budget ranking's order (over the seed replicates' means with `replicates: N`) when every
+    fine-tune and its evaluations are in the store, else None."""
+    entries, failures = rank(replicate_candidates(store, config, planner, base, singles),
                              [b.benchmark for b in config.benchmarks])
     return None if failures else [e["dataset"] for e in entries]
 
@@ -63,7 +70,8 @@ def full_order(store, config, planner, singles) -> list[str] | None:
 def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_failed: bool = False, rerun=(),
                  display: bool = True, executor=None, top: int = 3, slots: int = 1) -> tuple[int, dict]:
     """`strategy` run live: each observation trains the alive datasets' segments to the iteration (through the
-    scheduler), evaluates them and reads their standings from the store."""
+    scheduler; every seed replicate's with `replicates: N`), evaluates them and reads their standings from the
+    store (each dataset's mean over its replicates: `replicate_standing`)."""
     planner, plan, base, singles = planned
     benchmarks = [b.benchmark for b in config.benchmarks]
     sched = config.schedule("finetune")
@@ -85,15 +93,22 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
             shared["executor"] = create_executor(config)
         return shared["executor"]
 
-    def trained_key(name: str, n: int) -> str:
-        return singles[name].key if n == iters else segment_key(singles[name].key, n)
+    # each dataset's fine-tunes: replicate 0 (the ranked one), then replicates 1..N-1 (`replicates: N`)
+    runs = {ds.name: [singles[ds.name]] for ds in config.train}
+    for _, nodes in planner.replicates(base):
+        for name, node in nodes.items():
+            runs[name].append(node)
+
+    def trained_key(node, n: int) -> str:
+        return node.key if n == iters else segment_key(node.key, n)
 
     def observe(n: int, names: list[str]) -> list[Standing]:
         nonlocal code
         keys = []
         for name in names:
-            key = trained_key(name, n)
-            keys += [key] + [e.key for e in evaluations_of(plan, key)]
+            for node in runs[name]:
+                key = trained_key(node, n)
+                keys += [key] + [e.key for e in evaluations_of(plan, key)]
         sub = subplan(plan, fixed + keys)
         states = store.states(list(sub.nodes))
         todo = rerun or retry_failed or any(states.get(k) != DONE for k in sub.nodes)
@@ -102,7 +117,8 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
         if display:
             summarize(report, sub)
         code = max(code, report.exit_code)
-        return [read_standing(store, config, by_name[name], trained_key(name, n), n, iters) for name in names]
+        return [replicate_standing([read_standing(store, config, by_name[name], trained_key(node, n), n, iters)
+                                    for node in runs[name]], benchmarks) for name in names]
 
     try:
         outcome = drive(strategy, [ds.name for ds in config.train], iters, benchmarks, observe,
@@ -117,8 +133,9 @@ def run_strategy(config, store, experiment_id: int, planned, strategy, *, retry_
                 print(f"{strategy.name} at {step['iteration']}/{iters} iterations: stopped "
                       f"{', '.join(step['stopped'])}; {alive} continue", file=sys.stderr)
     entries, failures = budget_ranking(outcome.final, benchmarks)
-    reference = full_order(store, config, planner, singles)
-    return code, {"entries": entries, "failures": failures,
-                  "budget": budget_figures(strategy.name, outcome.reached, iters, batch), "rungs": outcome.steps,
+    reference = full_order(store, config, planner, base, singles)
+    return code, {"entries": entries, "failures": failures, "replicates": int(config.replicates),
+                  "budget": budget_figures(strategy.name, outcome.reached, iters, batch, config.replicates),
+                  "rungs": outcome.steps,
                   "makespan": {"iterations": outcome.makespan, "slots": outcome.slots},
                   "fidelity": fidelity([e["dataset"] for e in entries], reference, top) if reference else None}

@@ -12,7 +12,10 @@ measured (what the halving rule's bootstrap resamples). The flat format has one 
 point's iteration, `batch` 1). With `--per-image` the per-image values are added as lines whose `image` names
 the image (the headline line has an empty `image`). Every dataset needs a final point (fraction 1): it is the
 full-budget result a replay is scored against. Replicate 0 is the ranked fine-tune; `replicates: N` adds
-replicates 1..N-1, the same fine-tunes with derived seeds (`planning.plan.replicate_seed`).
+replicates 1..N-1, the same fine-tunes with derived seeds (`planning.plan.replicate_seed`). A dataset's standing
+over its replicates (`replicate_standing`; `mean_curves` for a whole curve set) is what `rank --budget` decides
+on with `replicates: N`: the mean over the replicates, as the full ranking's (`ranking.over_replicates`), with
+the replicates themselves attached for the bootstrap to resample (`stats.seed_replicates`).
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from orchestrator.planning.segments import SEGMENT, segment_key
+from orchestrator.results.ranking import replicate_metrics
 from orchestrator.results.stored import headline, image_values
 from orchestrator.stats import finite
 from orchestrator.store import DONE
@@ -46,6 +50,8 @@ class Standing:
     per_image: dict[str, np.ndarray] = field(default_factory=dict)
     error: str | None = None
     images: dict[str, list[str]] = field(default_factory=dict)   # benchmark -> image names of `per_image`
+    # its seed replicates' standings (replicate 0 first) when it is their mean (`replicate_standing`)
+    replicates: list["Standing"] = field(default_factory=list)
 
     @property
     def fraction(self) -> float:
@@ -93,6 +99,50 @@ class CurveSet:
 
     def final(self) -> list[Standing]:
         return [self.points[d][self.iters] for d in self.datasets]
+
+
+def replicate_standing(runs: Sequence[Standing], benchmarks: Sequence[str]) -> Standing:
+    """A dataset's standing over its seed replicates at one iteration (`runs`: replicate 0 first): the metrics
+    are the replicates' means per benchmark (`ranking.replicate_metrics`, as the full ranking's), the node
+    replicate 0's, the error the first failed replicate's (named), and `replicates` the runs themselves (the
+    paired bootstrap draws them: `stats.replicate_means`). Per-image values are the runs' means where every run
+    scored the same images. One run: that run as it is."""
+    runs = list(runs)
+    if len(runs) < 2:
+        return runs[0]
+    first = runs[0]
+    error = next((f"replicate {r}: {s.error}" if r else s.error for r, s in enumerate(runs) if s.error), None)
+    out = Standing(dataset=first.dataset, label=first.label, node=first.node, iteration=first.iteration,
+                   iters=first.iters, metrics=replicate_metrics([s.metrics for s in runs], benchmarks), error=error,
+                   replicates=runs)
+    for b in benchmarks:
+        names = [s.images.get(b) for s in runs]
+        if all(b in s.per_image for s in runs) and all(n == names[0] for n in names):
+            out.per_image[b] = np.mean([s.per_image[b] for s in runs], axis=0)
+            if names[0] is not None:
+                out.images[b] = list(names[0])
+    return out
+
+
+def mean_curves(curve_sets: Sequence[CurveSet]) -> CurveSet:
+    """The curves of the replicate means (`replicate_standing` at every iteration every replicate recorded), of
+    curve sets of one experiment and model (replicate -1: the mean): what `rank --budget` with `replicates: N`
+    observes, so that `budget simulate` replays it."""
+    sets = sorted(curve_sets, key=lambda c: c.replicate)
+    first = sets[0]
+    for c in sets[1:]:
+        if (c.iters, c.batch, list(c.benchmarks), sorted(c.datasets)) != \
+                (first.iters, first.batch, list(first.benchmarks), sorted(first.datasets)):
+            raise FormatError(None, f"replicate {c.replicate} of {first.experiment!r}/{first.model!r} has other "
+                                    f"datasets, benchmarks or schedule than replicate {first.replicate}")
+    out = CurveSet(experiment=first.experiment, model=first.model, replicate=-1, iters=first.iters,
+                   batch=first.batch, benchmarks=list(first.benchmarks), metrics=dict(first.metrics),
+                   datasets=list(first.datasets))
+    for d in first.datasets:
+        common = set.intersection(*(set(c.points.get(d, {})) for c in sets))
+        out.points[d] = {n: replicate_standing([c.points[d][n] for c in sets], first.benchmarks)
+                         for n in sorted(common)}
+    return out
 
 
 # ------------------------------------------------------------------------------------------------ the store

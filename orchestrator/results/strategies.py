@@ -42,7 +42,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from orchestrator.planning.segments import segment_iterations
-from orchestrator.results.curves import CurveSet, Standing
+from orchestrator.results.curves import CurveSet, Standing, mean_curves
 from orchestrator.results.ranking import Candidate, rank
 from orchestrator.stats import kendall_tau, replicate_means
 from stereo.errors import StereoError
@@ -510,12 +510,16 @@ def drive_async(strategy, datasets: Sequence[str], iters: int, benchmarks: Seque
 
 def budget_ranking(standings: Sequence[Standing], benchmarks: Sequence[str]) -> tuple[list[dict], list[dict]]:
     """(entries, failures): datasets that ran further first; within one iteration, by mean (ties by name).
-    Each entry carries `fraction_reached` and `iteration`."""
+    Each entry carries `fraction_reached` and `iteration`; a standing over seed replicates (`replicates`) gives
+    its entry each replicate's mean and their spread, as the full ranking's entries have."""
     entries, failures = [], []
     for iteration in sorted({s.iteration for s in standings}, reverse=True):
         group = [s for s in standings if s.iteration == iteration]
         ranked, failed = rank([Candidate(dataset=s.dataset, label=s.label, node=s.node, metrics=s.metrics,
-                                         error=s.error) for s in group], benchmarks)
+                                         error=s.error, replicates=tuple(
+                                             Candidate(dataset=r.dataset, label=r.label, node=r.node,
+                                                       metrics=r.metrics, error=r.error) for r in s.replicates))
+                               for s in group], benchmarks)
         by_name = {s.dataset: s for s in group}
         for e in ranked:
             s = by_name[e["dataset"]]
@@ -524,12 +528,15 @@ def budget_ranking(standings: Sequence[Standing], benchmarks: Sequence[str]) -> 
     return entries, failures
 
 
-def budget_figures(strategy: str, reached: Mapping[str, int], iters: int, batch: int) -> dict:
-    """Compute spent against the full budget: iterations × batch size summed over the fine-tunes."""
-    spent = sum(int(n) for n in reached.values()) * int(batch)
-    full = len(reached) * int(iters) * int(batch)
-    return {"strategy": strategy, "iterations_spent": spent, "iterations_full": full,
-            "fraction": spent / full if full else 1.0}
+def budget_figures(strategy: str, reached: Mapping[str, int], iters: int, batch: int, replicates: int = 1) -> dict:
+    """Compute spent against the full budget: iterations × batch size summed over the fine-tunes, each of its
+    `replicates` seed replicates counted (against the full ranking with as many; the key is there from 2)."""
+    n = max(1, int(replicates))
+    spent = sum(int(x) for x in reached.values()) * int(batch) * n
+    full = len(reached) * int(iters) * int(batch) * n
+    out = {"strategy": strategy, "iterations_spent": spent, "iterations_full": full,
+           "fraction": spent / full if full else 1.0}
+    return dict(out, replicates=n) if n > 1 else out
 
 
 def fidelity(order: Sequence[str], reference: Sequence[str], k: int) -> dict:
@@ -607,6 +614,7 @@ def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[Curv
     (`noise_ceiling`) where there are several replicates."""
     out = []
     kinds = set()
+    means = mean_curves(curve_sets) if len({c.replicate for c in curve_sets}) > 1 else None
     for spec, strategy in strategies:
         per = []
         for c in curve_sets:
@@ -633,9 +641,31 @@ def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[Curv
                     "regret": _interval([p["regret"] for p in per]),
                     "makespan": _interval([p["makespan"] for p in per]),
                     "makespan_fraction": _interval([p["makespan_fraction"] for p in per]), "replicates": per})
+        if means is not None:
+            out[-1]["over_replicates"] = replay_over_replicates(spec, strategy, means, len(curve_sets), top=top,
+                                                                slots=slots)
     return {"top_k": top, "slots": int(slots), "replicates": sorted({c.replicate for c in curve_sets}),
             "reference": " / ".join(sorted(kinds)), "noise_ceiling": noise_ceiling(curve_sets, top=top),
             "strategies": out}
+
+
+def replay_over_replicates(spec: str, strategy, means: CurveSet, replicates: int, *, top: int = 3,
+                           slots: int = 1) -> dict:
+    """`strategy` replayed on the replicate means (`curves.mean_curves`): what `rank --budget SPEC` decides with
+    `replicates: N` (every replicate trained to each rung, the decision on their mean) — its ranking, rungs,
+    compute (all N replicates counted), make-span, and its fidelity to the full ranking of the same replicates'
+    means (what the live run's "fidelity" reports; not an independent measure: the strategies' `kendall_tau`
+    is)."""
+    outcome = replay(strategy, means, slots=slots)
+    entries, failures = budget_ranking(outcome.final, means.benchmarks)
+    order = [e["dataset"] for e in entries]
+    full, _ = budget_ranking(means.final(), means.benchmarks)
+    return {"replicates": int(replicates), "ranking": order, "failed": [f["dataset"] for f in failures],
+            "reached": outcome.reached, "rungs": outcome.steps,
+            "budget": budget_figures(spec, outcome.reached, means.iters, means.batch, replicates),
+            "makespan": outcome.makespan,
+            "makespan_fraction": outcome.makespan / full_makespan(len(means.datasets), means.iters, slots),
+            "fidelity": fidelity(order, [e["dataset"] for e in full], top)}
 
 
 def _params(strategy) -> dict:
