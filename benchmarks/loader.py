@@ -7,6 +7,9 @@ Per worker (one thread: OpenCV is limited to one thread, as inside a DataLoader 
   loader: the dataset's `ds[(i, seed)]` with `build_train_transform()` (decode + checks + colour jitter +
           right-image erasing in the released order + pad/crop 352x640), the item a training DataLoader worker
           produces (`Compose` computes per-pixel work inside the crop window only, see `jitter_erase_crop`).
+  pixels: the project's readers (`stereo.io`, through `stereo.png_decoder`) of the same three files: the decode
+          the loader really pays, which since the fast PNG path is below the raw limit above; "loader /
+          pixels-only" then says what augmentation and the dataset's checks still cost on top of it.
 Both run back to back in each of R rounds of M items (alternating which goes first), so each round gives a
 ratio measured under the same machine load; the headline is the median of these paired ratios (target
 >= 0.85, and >= 0.90 in the second phase). It also prints the best round's samples/s of each and where the
@@ -30,6 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from stereo.datasets import build_dataset
+from stereo.io import read_image, read_raw
 from stereo.memory import keep_freed_memory
 from stereo.transforms import build_train_transform
 
@@ -69,12 +73,12 @@ def time_round(fn, items: list[int]) -> float:
     return (CLOCK() - t0) / len(items)
 
 
-def measure(raw, loader, decode, augment, items: list[int], rounds: int) -> dict:
+def measure(raw, loader, decode, augment, pixels, items: list[int], rounds: int) -> dict:
     """Per-round seconds per item of each step, the steps back to back (order alternating per round)."""
-    for fn in (raw, loader, decode, augment):  # warm the page cache and the allocator
+    for fn in (raw, loader, decode, augment, pixels):  # warm the page cache and the allocator
         time_round(fn, items[:3])
-    out = {"raw": [], "loader": [], "decode": [], "augment": []}
-    steps = [("raw", raw), ("loader", loader), ("decode", decode), ("augment", augment)]
+    out = {"raw": [], "loader": [], "decode": [], "augment": [], "pixels": []}
+    steps = [("raw", raw), ("loader", loader), ("decode", decode), ("augment", augment), ("pixels", pixels)]
     for r in range(rounds):
         for label, fn in (steps if r % 2 == 0 else steps[::-1]):
             out[label].append(time_round(fn, items))
@@ -91,6 +95,9 @@ def report(title: str, rounds: dict, target: float) -> float:
           f"[{med['raw'] * 1e3:.2f}])")
     print(f"  training loader (decode+augment): {1 / t['loader']:7.1f} samples/s  ({t['loader'] * 1e3:.2f} ms "
           f"[{med['loader'] * 1e3:.2f}])")
+    print(f"  pixels only (stereo.io readers):  {1 / t['pixels']:7.1f} samples/s  ({t['pixels'] * 1e3:.2f} ms "
+          f"[{med['pixels'] * 1e3:.2f}]); loader / pixels-only: "
+          f"{float(np.median(np.array(rounds['pixels']) / np.array(rounds['loader']))):.2f}x median of paired rounds")
     print(f"    of which dataset decode alone:  {t['decode'] * 1e3:.2f} ms [{med['decode'] * 1e3:.2f}]; "
           f"augmentation alone: {t['augment'] * 1e3:.2f} ms [{med['augment'] * 1e3:.2f}]")
     print(f"  loader / raw decode limit: {ratio:.2f}x median of paired rounds (quartiles "
@@ -136,6 +143,12 @@ def main(argv=None) -> int:
             cv2.imread(str(f.right), cv2.IMREAD_COLOR)
             cv2.imread(str(f.disp), cv2.IMREAD_UNCHANGED)
 
+        def pixels(i):  # the project's own readers (stereo.io): the decoder the loader really uses
+            f = files[i]
+            read_image(f.left)
+            read_image(f.right)
+            read_raw(f.disp)
+
         seeds = iter(range(10**9))
         loader = lambda i: ds[(i, next(seeds))]
         decode = lambda i: raw_ds[i]
@@ -143,11 +156,11 @@ def main(argv=None) -> int:
 
         print(f"KITTI-sized samples ({KITTI_W}x{KITTI_H}), {what}; 1 worker, cv2 threads 1; "
               f"{args.rounds} rounds x {args.iters} items; {'CPU' if args.cpu_time else 'wall'} time")
-        report("default allocator", measure(raw, loader, decode, augment, items, args.rounds), 0.85)
+        report("default allocator", measure(raw, loader, decode, augment, pixels, items, args.rounds), 0.85)
         if not args.no_malloc_phase:
             if keep_freed_memory():
                 report("glibc keeping freed memory (stereo.memory, as the trainer sets in its DataLoader workers)",
-                       measure(raw, loader, decode, augment, items, args.rounds), 0.90)
+                       measure(raw, loader, decode, augment, pixels, items, args.rounds), 0.90)
             else:
                 print("(not glibc: the allocator phase is skipped)")
     return 0

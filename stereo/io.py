@@ -1,18 +1,25 @@
 """Readers (and the writers the project needs) for every image and disparity encoding of the stereo datasets.
 
-Decoding goes through OpenCV (`cv2.imread`, which expands palette PNGs itself) because it is the fastest
-decoder available; only the file-level checks (missing, truncated JPEG, bad PFM header) are done here.
+Decoding goes through OpenCV (`cv2.imread`, which expands palette PNGs itself), except for the two PNG kinds
+every training sample is made of, 8-bit RGB images and single-channel grey disparities: those go through
+`stereo.png_decoder` (libdeflate and a compiled unfilter, or imagecodecs' libpng), measured up to twice as fast
+as OpenCV's (benchmarks/loader.py). PNG is lossless, so both give the same pixels (tested against OpenCV); a
+file the fast path does not take is handed to OpenCV, which keeps today's messages. Only the file-level checks (missing, truncated JPEG, bad PFM
+header) are done here.
 Every failure raises `FormatError(path, ...)`; readers return raw decoded values, and the dataset families
 apply their own invalid-value conventions on top.
 """
 from __future__ import annotations
 
+import os
+import threading
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from stereo.errors import FormatError
+from stereo.png_decoder import AVAILABLE as PNG_FAST, GREY8, GREY16, RGB8, decode_png, png_kind
 
 __all__ = ["read_image", "read_gray", "read_png16", "write_png16", "read_pfm", "write_pfm",
            "read_sintel_disparity", "read_fsd_disparity", "read_npy", "read_dsp5", "read_float16_png",
@@ -52,18 +59,48 @@ def _imread(path, flags: int) -> np.ndarray:
     return img
 
 
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _RGB_DIRECT = cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION if hasattr(cv2, "IMREAD_COLOR_RGB") else None
+
+
+def _png_kind(path: Path) -> tuple[int, int] | None:
+    """(bit depth, colour type) of a non-interlaced PNG from its header, else None (not a PNG, unreadable)."""
+    try:
+        with open(path, "rb") as fh:
+            return png_kind(fh.read(29))
+    except OSError:
+        return None
 
 
 def _is_png_rgb8(path: Path) -> bool:
     """Whether the file is a PNG whose header (IHDR) declares 8-bit truecolour without alpha (colour type 2)."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(26)
-    except OSError:
-        return False
-    return len(head) == 26 and head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR" and head[24:26] == b"\x08\x02"
+    return _png_kind(path) == RGB8
+
+
+_scratch = threading.local()
+
+
+def _file_bytes(path: Path) -> memoryview:
+    """The file's bytes in this thread's reused buffer (valid until its next call): a fresh megabyte-sized
+    `bytes` per image costs page faults that were measured at a tenth of the decode."""
+    with open(path, "rb", buffering=0) as fh:
+        size = os.fstat(fh.fileno()).st_size
+        buf = getattr(_scratch, "buf", None)
+        if buf is None or len(buf) < size + 1:
+            buf = _scratch.buf = bytearray(max(size + 1, 2 * len(buf or b"")))
+        view = memoryview(buf)
+        n = 0
+        while True:  # until end of file (a file growing meanwhile is read as far as the buffer holds)
+            got = fh.readinto(view[n:])
+            if not got:
+                break
+            n += got
+    return view[:n]
+
+
+def _decode_png_fast(path: Path, kinds: tuple[tuple[int, int], ...]) -> np.ndarray | None:
+    """The pixels through stereo.png_decoder when the file is a PNG of one of `kinds`, else None (OpenCV's turn)."""
+    kind = _png_kind(path) if PNG_FAST else None
+    return decode_png(_file_bytes(path), kind, path) if kind in kinds else None
 
 
 def read_image(path) -> np.ndarray:
@@ -73,7 +110,11 @@ def read_image(path) -> np.ndarray:
     bytes as decoding it unchanged and swapping the channels, without the second image-sized array. Other
     images are decoded unchanged and converted afterwards (measured faster than OpenCV converting them).
     """
-    if _RGB_DIRECT is not None and _is_png_rgb8(_existing(path)):
+    path = _existing(path)
+    fast = _decode_png_fast(path, (RGB8,))
+    if fast is not None:
+        return fast
+    if _RGB_DIRECT is not None and _is_png_rgb8(path):
         return _imread(path, _RGB_DIRECT)
     img = _imread(path, cv2.IMREAD_UNCHANGED)
     if img.dtype == np.uint16:
@@ -90,7 +131,7 @@ def read_image(path) -> np.ndarray:
 
 def read_gray(path) -> np.ndarray:
     """H×W uint8 grey (masks): colour and palette images are converted to luminance."""
-    img = _imread(path, cv2.IMREAD_UNCHANGED)
+    img = read_raw(path)
     if img.ndim == 3:
         code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         img = cv2.cvtColor(img, code)
@@ -101,7 +142,9 @@ def read_gray(path) -> np.ndarray:
 
 def read_raw(path) -> np.ndarray:
     """Decoded pixels as stored (no colour conversion, no depth reduction), channels in BGR(A) order."""
-    return _imread(path, cv2.IMREAD_UNCHANGED)
+    path = _existing(path)
+    fast = _decode_png_fast(path, (GREY8, GREY16))  # one channel: no order to mind
+    return fast if fast is not None else _imread(path, cv2.IMREAD_UNCHANGED)
 
 
 def read_png16(path) -> np.ndarray:
