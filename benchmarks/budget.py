@@ -82,9 +82,10 @@ STATED_STEP_S = 1.0
 def choose(results: dict[str, dict], max_compute: float = 0.5) -> tuple[str | None, dict]:
     """The default: among the non-full strategies whose compute, averaged over the sources, is at most
     `max_compute` (an adaptive rule may spend more where it cannot tell the datasets apart), the one whose worst
-    source is best, measured as the gap of its mean tau to that source's noise ceiling (the full strategy's
-    tau, the ceiling measured the same way); ties by lower mean compute. A strategy not replayable on a source
-    (its rungs not recorded there) is judged on the others. Returns (spec, {spec: {"worst_gap",
+    source is best, measured as the gap of its mean tau to the full strategy's tau on that source (the full
+    ranking's own fidelity, measured as every strategy's is: like for like; the noise ceiling of disjoint
+    replicate halves, `stats.noise_ceiling`, is printed beside it); ties by lower mean compute. A strategy not
+    replayable on a source (its rungs not recorded there) is judged on the others. Returns (spec, {spec: {"worst_gap",
     "worst_source", "compute" (the most on one source), "mean_compute"}})."""
     specs = list(dict.fromkeys(s["strategy"] for r in results.values() for s in r["strategies"]))
     table = {}
@@ -169,7 +170,7 @@ def replay_main(args) -> int:
     names = list(results)
     short = {n: n.split(" (")[0].replace("family-", "")[:13] for n in names}
     print(f"\n== tau / compute per strategy and source (slots {args.slots}); worst: lowest tau minus the "
-          f"source's ceiling")
+          f"full strategy's tau on the source")
     print(f"{'strategy':<46}" + "".join(f"{short[n]:>14}" for n in names) + "  worst")
     for spec, _ in strategies:
         cells = []
@@ -181,14 +182,15 @@ def replay_main(args) -> int:
         print(f"{spec:<46}" + "".join(f"{c:>14}" for c in cells) +
               f"  {short[t['worst_source']]} ({t['worst_gap']:+.2f})")
     print("\n== the robust frontier: per compute cap, the strategy whose worst source is best (gap of its tau to "
-          "that source's ceiling)")
+          "the full strategy's tau on that source)")
     for cap in (0.2, 0.4, 0.6, 0.8):
         best, _ = choose(results, cap)
         print(f"  <= {100 * cap:.0f} %: " + (f"{best} (worst gap {table[best]['worst_gap']:+.2f} on "
                                              f"{table[best]['worst_source']}, compute "
                                              f"{100 * table[best]['mean_compute']:.0f} % on average, at most "
                                              f"{100 * table[best]['compute']:.0f} %)" if best else "none"))
-    print(f"\ndefault by the rule (best worst-case gap to the ceiling at <= {100 * args.max_compute:.0f} % compute "
+    print(f"\ndefault by the rule (best worst-case gap to the full strategy's tau at <= "
+          f"{100 * args.max_compute:.0f} % compute "
           f"on average over the sources): "
           f"{chosen} (worst gap {table[chosen]['worst_gap']:+.2f} on {table[chosen]['worst_source']}, compute "
           f"{100 * table[chosen]['mean_compute']:.0f} % on average, at most {100 * table[chosen]['compute']:.0f} %)"

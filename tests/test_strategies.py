@@ -277,3 +277,29 @@ def test_the_replay_over_replicate_means_decides_on_the_means_and_counts_every_r
     # one replicate: no replay over means, and compute as before (no replicates key)
     (one,) = simulate([("full", Full())], [_curves()])["strategies"]
     assert "over_replicates" not in one and "replicates" not in one["replicates"][0]["budget"]
+
+
+def test_the_simulators_noise_ceiling_is_the_one_rank_stores():
+    # three replicates: the ceiling is stats.noise_ceiling (disjoint halves of one replicate each: every pair),
+    # not each replicate against the others' mean, which is what the full strategy's fidelity still measures
+    from orchestrator.stats import noise_ceiling
+    sets = [_curves(replicate=0), _curves(replicate=1, shift={"A": 1.5}),
+            _curves(replicate=2, shift={"B": -1.5, "E": 3.0})]
+    orders = [["E", "A", "B", "C", "D", "F"], ["E", "B", "A", "C", "D", "F"], ["B", "A", "C", "E", "D", "F"]]
+    result = simulate([("full", Full())], sets)
+    ceiling = result["noise_ceiling"]
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    assert ceiling["kendall_tau"]["mean"] == pytest.approx(np.mean([_tau(orders[a], orders[b]) for a, b in pairs]))
+    assert ceiling["top_k_recall"]["mean"] == pytest.approx((3 + 2 + 2) / 9)
+    finals = {d: [c.points[d][100].mean(BENCH) for c in sets] for d in MEANS}
+    assert ceiling["measure"] == noise_ceiling(finals)
+    assert ceiling["measure"]["splits"] == 3 and ceiling["replicates"] == 3
+    # the full strategy is still scored against the other replicates' mean final errors
+    full_taus = [r["kendall_tau"] for r in result["strategies"][0]["replicates"]]
+    others = {0: ["B", "A", "E", "C", "D", "F"]}          # means of replicates 1 and 2: B 1.25, A 1.75, E 2
+    assert full_taus[0] == pytest.approx(_tau(orders[0], others[0]))
+    assert result["strategies"][0]["kendall_tau"]["mean"] != pytest.approx(ceiling["kendall_tau"]["mean"])
+    # two replicates: one split, replicate 0 against 1
+    two = simulate([("full", Full())], sets[:2])["noise_ceiling"]
+    assert two["kendall_tau"]["mean"] == pytest.approx(_tau(orders[0], orders[1])) and two["measure"]["splits"] == 1
+    assert simulate([("full", Full())], sets[:1])["noise_ceiling"] is None

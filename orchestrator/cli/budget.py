@@ -173,8 +173,8 @@ def print_simulation(result: dict, stream=None) -> None:
     k = result["top_k"]
     ceiling = result.get("noise_ceiling")
     if ceiling:
-        print(f"noise ceiling (each replicate's full ranking against the others'): tau "
-              f"{_figure(ceiling['kendall_tau'])}, top-{k} {_figure(ceiling['top_k_recall'])}", file=stream)
+        print(f"noise ceiling ({ceiling['source']}): tau {_figure(ceiling['kendall_tau'])}, top-{k} "
+              f"{_figure(ceiling['top_k_recall'])}", file=stream)
     else:
         print("noise ceiling: unknown (one replicate; record `replicates: N` >= 2 to measure it)", file=stream)
     print(f"{'strategy':<28}{'compute':>17}{'span':>6}{'tau':>20}{f'top-{k}':>20}{'regret':>23}  ranking (replicate "

@@ -3,25 +3,22 @@
 
 Present when the store holds curves: every dataset's full fine-tune and evaluations below the full schedule
 (`evaluation.at`, or a halving run continued with `rank --budget full`), in every seed replicate. The noise
-ceiling drawn is the one stored with the ranking (`rank` with `replicates: N`: `orchestrator.stats.noise_ceiling`,
-disjoint replicate halves) when there is one, else the one the curves give (`strategies.noise_ceiling`: each
-replicate's full ranking against the other replicates', the measure every strategy's fidelity uses); both need
-two replicates or more, and with one the table and the figure say it is unknown. Replaying reads only: nothing is trained, evaluated or stored.
+ceiling is `orchestrator.stats.noise_ceiling` (the full rankings of disjoint replicate halves compared): the one
+stored with the ranking (`rank` with `replicates: N`) when there is one, else the same measure of the curves'
+final points (`strategies.curves_noise_ceiling`); both need two replicates or more, and with one the table and
+the figure say it is unknown. Replaying reads only: nothing is trained, evaluated or stored.
 """
 from __future__ import annotations
 
 from orchestrator.report.table import Cell, Row, Table, text_cell
 from orchestrator.results.curves import current_curves
-from orchestrator.results.strategies import DEFAULT_SPECS, parse_strategy, simulate
+from orchestrator.results.strategies import DEFAULT_SPECS, ceiling_entry, parse_strategy, simulate
 
 
 def stored_ceiling_entry(nc: dict) -> dict:
     """A stored `stats.noise_ceiling` in the frontier's shape (mean and interval: here the range over splits)."""
-    return {"kendall_tau": {"mean": nc["kendall_tau"], "interval": list(nc.get("kendall_tau_range") or []) or None,
-                            "n": nc.get("splits")},
-            "top_k_recall": {"mean": nc.get("top_k_agreement"), "interval": None, "n": nc.get("splits")},
-            "source": f"stored with the ranking: {nc.get('replicates')} replicates, rankings of disjoint halves "
-                      f"({nc.get('splits')} split(s); range over the splits)", "replicates": nc.get("replicates")}
+    return ceiling_entry(nc, f"stored with the ranking: {nc.get('replicates')} replicates, rankings of disjoint "
+                             f"halves ({nc.get('splits')} split(s); range over the splits)")
 
 
 def load_frontier(store, current, *, specs=DEFAULT_SPECS, slots: int | None = None,

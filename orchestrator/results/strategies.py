@@ -45,6 +45,7 @@ from orchestrator.planning.segments import segment_iterations
 from orchestrator.results.curves import CurveSet, Standing, mean_curves
 from orchestrator.results.ranking import Candidate, rank
 from orchestrator.stats import kendall_tau, replicate_means
+from orchestrator.stats import noise_ceiling as stats_noise_ceiling
 from stereo.errors import StereoError
 
 
@@ -587,23 +588,35 @@ def full_makespan(datasets: int, iters: int, slots: int) -> float:
     return clock.time
 
 
-def noise_ceiling(curve_sets: Sequence[CurveSet], *, top: int = 3) -> dict | None:
-    """What a second full run agrees with, measured as every strategy's fidelity is: each replicate's full
-    ranking against the full ranking of the other replicates' mean final errors (Kendall's tau, top-`top`
-    recall; mean and 95 % interval over replicates). None with fewer than two replicates."""
-    if len({c.replicate for c in curve_sets}) < 2:
+def ceiling_entry(nc: dict, source: str) -> dict:
+    """A `stats.noise_ceiling` in the shape of the strategies' figures (what `simulate`, the report's frontier
+    and `budget simulate` show): tau's mean over the splits with their range as its interval, the top-k
+    agreement as recall; the measure itself under "measure"."""
+    return {"kendall_tau": {"mean": nc["kendall_tau"], "interval": list(nc.get("kendall_tau_range") or []) or None,
+                            "n": nc.get("splits")},
+            "top_k_recall": {"mean": nc.get("top_k_agreement"), "interval": None, "n": nc.get("splits")},
+            "replicates": nc.get("replicates"), "source": source, "measure": dict(nc)}
+
+
+def curves_noise_ceiling(curve_sets: Sequence[CurveSet], *, top: int = 3) -> dict | None:
+    """What a second full run agrees with: `stats.noise_ceiling` (the one definition, what `rank` stores: the
+    full rankings of disjoint halves of the replicates compared) of each dataset's final mean error per
+    replicate, as `ceiling_entry`. None with fewer than two replicates (or two datasets with every final)."""
+    sets = sorted(curve_sets, key=lambda c: c.replicate)
+    if len({c.replicate for c in sets}) < 2:
         return None
-    taus, recalls = [], []
-    for c in curve_sets:
-        ref_means, _ = reference_means(curve_sets, c.replicate)
-        reference = sorted(ref_means, key=lambda d: (ref_means[d], d))
-        own = {s.dataset: s.mean(c.benchmarks) for s in c.final()}
-        order = sorted((d for d in own if own[d] is not None), key=lambda d: (own[d], d))
-        k = min(top, len(reference))
-        taus.append(kendall_tau(order, reference))
-        recalls.append(len(set(order[:k]) & set(reference[:k])) / k if k else None)
-    return {"kendall_tau": _interval(taus), "top_k_recall": _interval(recalls), "replicates": len(taus),
-            "source": f"replicate curves: each of {len(taus)} replicates' full ranking against the others' mean"}
+    means: dict[str, list[float | None]] = {d: [] for d in sets[0].datasets}
+    for c in sets:
+        finals = {d: c.points[d][c.iters].mean(c.benchmarks) for d in c.datasets if c.iters in c.points.get(d, {})}
+        for d in means:
+            means[d].append(finals.get(d))
+    nc = stats_noise_ceiling(means, top=top)
+    if nc is None:
+        return None
+    rule = ("replicate 0 against 1" if nc["replicates"] == 2 else
+            f"{nc['splits']} {'' if nc['split_rule'] == 'all' else 'random '}splits into halves of {nc['half']}")
+    return ceiling_entry(nc, f"the recorded curves' {nc['replicates']} replicates: full rankings of disjoint "
+                             f"replicate halves ({rule}; range over the splits)")
 
 
 def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[CurveSet], *, top: int = 3,
@@ -611,7 +624,7 @@ def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[Curv
     """Replay every strategy on every replicate; per strategy its compute, its make-span on `slots` slots (in
     iterations and against the full ranking's), ranking (per replicate) and fidelity against the full ranking
     (Kendall's tau, top-`top` recall, regret), as mean and 95 % interval over replicates; and the noise ceiling
-    (`noise_ceiling`) where there are several replicates."""
+    (`curves_noise_ceiling`: `stats.noise_ceiling`) where there are several replicates."""
     out = []
     kinds = set()
     means = mean_curves(curve_sets) if len({c.replicate for c in curve_sets}) > 1 else None
@@ -645,7 +658,7 @@ def simulate(strategies: Sequence[tuple[str, object]], curve_sets: Sequence[Curv
             out[-1]["over_replicates"] = replay_over_replicates(spec, strategy, means, len(curve_sets), top=top,
                                                                 slots=slots)
     return {"top_k": top, "slots": int(slots), "replicates": sorted({c.replicate for c in curve_sets}),
-            "reference": " / ".join(sorted(kinds)), "noise_ceiling": noise_ceiling(curve_sets, top=top),
+            "reference": " / ".join(sorted(kinds)), "noise_ceiling": curves_noise_ceiling(curve_sets, top=top),
             "strategies": out}
 
 
