@@ -1,7 +1,7 @@
 """Readers (and the writers the project needs) for every image and disparity encoding of the stereo datasets.
 
-Decoding goes through OpenCV (`cv2.imread`, which expands palette PNGs itself), except for the two PNG kinds
-every training sample is made of, 8-bit RGB images and single-channel grey disparities: those go through
+Decoding goes through OpenCV (`cv2.imread`, which expands palette PNGs itself), except for the PNG kinds
+every training sample is made of, 8-bit RGB(A) images and single-channel grey disparities: those go through
 `stereo.png_decoder` (libdeflate and a compiled unfilter, or imagecodecs' libpng), measured up to twice as fast
 as OpenCV's (benchmarks/loader.py). PNG is lossless, so both give the same pixels (tested against OpenCV); a
 file the fast path does not take is handed to OpenCV, which keeps today's messages. Only the file-level checks (missing, truncated JPEG, bad PFM
@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from stereo.errors import FormatError
-from stereo.png_decoder import AVAILABLE as PNG_FAST, GREY8, GREY16, RGB8, decode_png, png_kind
+from stereo.png_decoder import AVAILABLE as PNG_FAST, GREY8, GREY16, RGB8, RGBA8, decode_png, png_kind
 
 __all__ = ["read_image", "read_gray", "read_png16", "write_png16", "read_pfm", "write_pfm",
            "read_sintel_disparity", "read_fsd_disparity", "read_npy", "read_dsp5", "read_float16_png",
@@ -111,9 +111,9 @@ def read_image(path) -> np.ndarray:
     images are decoded unchanged and converted afterwards (measured faster than OpenCV converting them).
     """
     path = _existing(path)
-    fast = _decode_png_fast(path, (RGB8,))
+    fast = _decode_png_fast(path, (RGB8, RGBA8))
     if fast is not None:
-        return fast
+        return fast if fast.shape[2] == 3 else cv2.cvtColor(fast, cv2.COLOR_RGBA2RGB)  # SceneFlow's are RGBA
     if _RGB_DIRECT is not None and _is_png_rgb8(path):
         return _imread(path, _RGB_DIRECT)
     img = _imread(path, cv2.IMREAD_UNCHANGED)

@@ -22,12 +22,13 @@ try:
 except ImportError:  # optional speed: OpenCV decodes the same pixels
     deflate_crc32 = deflate_decode = png_decode = None
 
-__all__ = ["AVAILABLE", "RGB8", "GREY8", "GREY16", "png_kind", "decode_png"]
+__all__ = ["AVAILABLE", "RGB8", "RGBA8", "GREY8", "GREY16", "png_kind", "decode_png"]
 
 AVAILABLE = png_decode is not None
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
-# (bit depth, colour type) of the kinds taken here: 8-bit RGB images, 8/16-bit grey disparities and masks
-RGB8, GREY8, GREY16 = (8, 2), (8, 0), (16, 0)
+# (bit depth, colour type) of the kinds taken here: 8-bit RGB(A) images, 8/16-bit grey disparities and masks
+RGB8, RGBA8, GREY8, GREY16 = (8, 2), (8, 6), (8, 0), (16, 0)
+_CHANNELS = {0: 1, 2: 3, 6: 4}
 _MAX_PIXELS = 1 << 30                       # OpenCV's own limit on a decoded image
 _SEQUENTIAL_SHARE = 0.1                 # above this share of Average/Paeth rows libpng's SIMD code is faster
 _libpng_folders: set[str] = set()         # folders whose files had Average/Paeth rows: libpng first
@@ -123,7 +124,7 @@ def _decode_simple(data, kind: tuple[int, int]) -> np.ndarray | bool | None:
     width, height, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", ihdr)
     if (depth, colour) != kind or compression or filtering or interlace or not 0 < width * height <= _MAX_PIXELS:
         return None
-    channels = 3 if colour == 2 else 1
+    channels = _CHANNELS[colour]
     bpp = channels * depth // 8
     stride = width * bpp
     size = height * (stride + 1)
@@ -148,7 +149,7 @@ def _decode_simple(data, kind: tuple[int, int]) -> np.ndarray | bool | None:
 
 
 def decode_png(data, kind: tuple[int, int], path: Path | None = None) -> np.ndarray | None:
-    """Pixels of a PNG of `kind` (RGB in RGB order, grey as H×W, native byte order), or None (see module)."""
+    """Pixels of a PNG of `kind` (RGB(A) in RGB(A) order, grey as H×W, native byte order), or None (see module)."""
     if not AVAILABLE:
         return None
     folder = str(path.parent) if path is not None else None
@@ -165,5 +166,5 @@ def decode_png(data, kind: tuple[int, int], path: Path | None = None) -> np.ndar
     except Exception:  # corrupt or unusual: OpenCV's decode (and its error message) decides
         return None
     depth, colour = kind
-    shape_ok = img.ndim == 3 and img.shape[2] == 3 if colour == 2 else img.ndim == 2
+    shape_ok = img.ndim == 3 and img.shape[2] == _CHANNELS[colour] if colour else img.ndim == 2
     return img if shape_ok and img.dtype == (np.uint8 if depth == 8 else np.uint16) else None

@@ -40,12 +40,13 @@ def _chunk(kind: bytes, payload: bytes) -> bytes:
 
 
 def encode_png(img: np.ndarray, filters) -> bytes:
-    """A PNG of `img` (H×W×3 uint8 RGB, H×W uint8 or uint16 grey) whose row y uses filter filters[y % len]."""
+    """A PNG of `img` (H×W×3|4 uint8 RGB(A), H×W uint8 or uint16 grey) whose row y uses filters[y % len]."""
     height, width = img.shape[:2]
     depth = 16 if img.dtype == np.uint16 else 8
-    colour = 2 if img.ndim == 3 else 0
+    channels = img.shape[2] if img.ndim == 3 else 1
+    colour = {1: 0, 3: 2, 4: 6}[channels]
     rows = img.astype(">u2" if depth == 16 else np.uint8).reshape(height, -1).view(np.uint8)
-    bpp = (3 if colour == 2 else 1) * depth // 8
+    bpp = channels * depth // 8
     above = bytes(rows.shape[1])
     stream = bytearray()
     for y in range(height):
@@ -58,18 +59,21 @@ def encode_png(img: np.ndarray, filters) -> bytes:
 
 
 def _image(kind, height, width):
-    if kind == png_decoder.RGB8:
-        return RNG.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    if kind in (png_decoder.RGB8, png_decoder.RGBA8):
+        return RNG.integers(0, 256, (height, width, 3 if kind == png_decoder.RGB8 else 4), dtype=np.uint8)
     return RNG.integers(0, 256 if kind == png_decoder.GREY8 else 65536, (height, width),
                         dtype=np.uint8 if kind == png_decoder.GREY8 else np.uint16)
 
 
 def _opencv(path: Path, kind) -> np.ndarray:
+    """OpenCV's pixels in the decoder's channel order (RGB, RGBA, grey)."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if kind == png_decoder.RGBA8:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
     return img[..., ::-1] if kind == png_decoder.RGB8 else img
 
 
-@pytest.mark.parametrize("kind", [png_decoder.RGB8, png_decoder.GREY8, png_decoder.GREY16])
+@pytest.mark.parametrize("kind", [png_decoder.RGB8, png_decoder.RGBA8, png_decoder.GREY8, png_decoder.GREY16])
 @pytest.mark.parametrize("filters", [[0], [1], [2], [3], [4], [4, 3, 2, 1, 0, 1]])
 @pytest.mark.parametrize("size", [(1, 1), (2, 3), (7, 1), (5, 17)])
 def test_every_filter_gives_the_pixels_and_opencvs(tmp_path, monkeypatch, kind, filters, size):
@@ -81,8 +85,11 @@ def test_every_filter_gives_the_pixels_and_opencvs(tmp_path, monkeypatch, kind, 
     np.testing.assert_array_equal(ours, img)
     assert ours.dtype == img.dtype and ours.shape == img.shape
     np.testing.assert_array_equal(_opencv(path, kind), img)          # the encoder above is a valid PNG writer
-    read = io.read_image(path) if kind == png_decoder.RGB8 else io.read_raw(path)
-    np.testing.assert_array_equal(read, img)
+    if kind == png_decoder.RGBA8:   # read_image drops the alpha, as OpenCV's BGRA2RGB does
+        np.testing.assert_array_equal(io.read_image(path), img[..., :3])
+        np.testing.assert_array_equal(png_decoder.decode_png(path.read_bytes(), kind), img)
+    else:
+        np.testing.assert_array_equal(io.read_image(path) if kind == png_decoder.RGB8 else io.read_raw(path), img)
 
 
 def test_paeth_heavy_files_go_to_libpng_and_their_folder_after_them(tmp_path):
@@ -124,6 +131,12 @@ def test_every_shared_png_decodes_as_opencv_decodes_it():
     checked = 0
     for path in sorted(SHARED.rglob("*.png")):
         kind = io._png_kind(path)
+        if kind == png_decoder.RGBA8:      # SceneFlow: read_image against OpenCV's unchanged decode + BGRA2RGB
+            ours = io.read_image(path)
+            ref = cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGB)
+            assert ours.dtype == ref.dtype and np.array_equal(ours, ref), path
+            checked += 1
+            continue
         if kind == png_decoder.RGB8:
             ours = io.read_image(path)
         elif kind in (png_decoder.GREY8, png_decoder.GREY16):
