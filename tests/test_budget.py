@@ -286,6 +286,15 @@ def test_a_budgeted_ranking_never_passes_for_the_full_one(tmp_path, capsys):
     assert full["basis"]["strategy"] == "full" and set(full["basis"]["fractions"].values()) == {1.0}
     assert halved["basis"]["strategy"] == "halving" and sorted(halved["basis"]["fractions"].values()) == [0.5, 1.0]
     assert halved["ranking_id"] != full["ranking_id"]
+    # the full ranking again: the same entries and basis, so no second copy of it is stored
+    again = _run_json([*base, "rank", "--quiet", "--json"], capsys)
+    assert again["ranking_id"] == full["ranking_id"] and again["entries"] == full["entries"]
+    store = Store(f"sqlite:///{tmp_path / 'results' / 'experiments.db'}")
+    try:
+        exp = store.experiment(load_config(cfg).name).id
+        assert [r.id for r in store.rankings(exp)] == [halved["ranking_id"], full["ranking_id"]]
+    finally:
+        store.close()
     mixed = _run_json([*base, "mix", "--up-to", "1", "--no-run", "--quiet", "--json"], capsys)
     assert (mixed["ranking_id"], mixed["ranking_strategy"]) == (full["ranking_id"], "full")
     assert main([*base, "export", "--format", "json"]) == 0

@@ -162,3 +162,34 @@ def test_a_version_1_store_gains_the_ranking_basis(tmp_path):
     assert [r.id for r in store.rankings(exp)] == [new, old]
     with sqlite3.connect(path) as con:
         assert con.execute("select value from meta where key='schema_version'").fetchone()[0] == str(SCHEMA_VERSION)
+
+
+def test_a_repeated_ranking_is_not_stored_twice_when_another_basis_came_between(tmp_path):
+    # full, then a halving ranking (the other kind) of the same source, then the same full ranking again: no copy
+    store = Store(f"sqlite:///{tmp_path / 'experiments.db'}")
+    try:
+        exp = store.upsert_experiment("e", "stereo-anything", ["eth3d"], {})
+        full = {"benchmarks": {"eth3d": {"metric": "epe", "protocol": "igev"}}, "finetunes": {"a": "k", "b": "j"},
+                "strategy": "full", "fractions": {"a": 1.0, "b": 1.0}}
+        halving = dict(full, strategy="halving", fractions={"a": 1.0, "b": 0.5})
+        entries = [{"dataset": "a", "rank": 1, "mean": 1.0}, {"dataset": "b", "rank": 2, "mean": 2.0}]
+        first = store.add_ranking(exp, entries, [], basis=full)
+        halved = store.add_ranking(exp, entries, [], basis=halving)
+        assert halved != first
+        assert store.add_ranking(exp, entries, [], basis=full) == first
+        assert [r.id for r in store.rankings(exp)] == [halved, first]
+        # other entries with the same basis are a new ranking; the old entries after them are one again
+        swapped = [dict(entries[1], rank=1), dict(entries[0], rank=2)]
+        second = store.add_ranking(exp, swapped, [], basis=full)
+        assert second not in (first, halved)
+        third = store.add_ranking(exp, entries, [], basis=full)
+        assert third not in (first, halved, second) and store.ranking(exp).id == third
+        assert len(store.rankings(exp)) == 4
+        assert store.add_ranking(exp, entries, [], basis=full, source="halving") not in (first, halved, second, third)
+        # a budgeted ranking of another strategy came between two halving ones: the newest budgeted is that one
+        # (it would count), so the halving ranking is stored again
+        asha = store.add_ranking(exp, entries, [], basis=dict(halving, strategy="asha"))
+        assert store.add_ranking(exp, entries, [], basis=halving) not in (halved, asha)
+        assert store.add_ranking(exp, entries, [], basis=full) == third         # budgeted ones between: no copy
+    finally:
+        store.close()

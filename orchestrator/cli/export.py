@@ -77,7 +77,11 @@ def export_table(store, experiment, current=None) -> dict:
             row["evaluations"] = {b: _evaluation(ev, metric=_configured_metric(current.config, b),
                                                  value=row["metrics"].get(b)) for b, ev in stored.items()}
             rows.append(row)
-    ranking = store.ranking(experiment.id, source="measured")
+    # without the configuration: the newest full ranking, else the newest (a repeated full `rank` after a
+    # budgeted one stores no second copy, so the newest stored one may be the budgeted one)
+    from orchestrator.results.current import ranking_strategy
+    stored = store.rankings(experiment.id, source="measured")
+    ranking = next((r for r in stored if ranking_strategy(r) == "full"), stored[0] if stored else None)
     ranks = {(e["dataset"], e.get("node")): e["rank"] for e in (ranking.entries if ranking else [])}
     for key, role, label, datasets, k, state in store.model_links(experiment.id,
                                                                    ("custom",) if current else MODEL_ROLES):

@@ -13,11 +13,16 @@ class RankingQueries(StoreBase):
     @retrying
     def add_ranking(self, experiment_id: int, entries: list, failures: list, source: str = "measured",
                     basis: dict | None = None) -> int:
-        """Store a ranking snapshot (an unchanged repeat of the latest one returns its id); `basis` records per
-        benchmark the metric and protocol it ranked by, and the fine-tune nodes it ranked."""
+        """Store a ranking snapshot; `basis` records per benchmark the metric and protocol it ranked by, and the
+        fine-tune nodes it ranked. An unchanged repeat (entries, failures and basis) of the newest ranking of this
+        source and kind (full, or budgeted: `basis["strategy"]`) returns that one's id and stores nothing, also
+        where rankings of the other kind came between: a full `rank` after a halving one stores no second copy of
+        the full ranking. (Which ranking counts is chosen by kind first, then newest: `results.current`.)"""
+        kind = _kind(basis)
         with self.session() as s:
-            last = s.scalars(select(Ranking).where(Ranking.experiment_id == experiment_id, Ranking.source == source)
-                             .order_by(Ranking.id.desc())).first()
+            same = s.scalars(select(Ranking).where(Ranking.experiment_id == experiment_id, Ranking.source == source)
+                             .order_by(Ranking.id.desc()))
+            last = next((r for r in same if _kind(r.basis) == kind), None)
             if last is not None and last.entries == entries and last.failures == failures and last.basis == basis:
                 return last.id
             row = Ranking(experiment_id=experiment_id, created_at=time.time(), source=source, entries=entries,
@@ -40,3 +45,8 @@ class RankingQueries(StoreBase):
         with self.session() as s:
             return list(s.scalars(select(Ranking).where(Ranking.experiment_id == experiment_id,
                                                         Ranking.source == source).order_by(Ranking.id.desc())))
+
+
+def _kind(basis: dict | None) -> str:
+    """"full" or "budget": a ranking's kind by the strategy its basis names (none named: full)."""
+    return "full" if (basis or {}).get("strategy", "full") == "full" else "budget"
