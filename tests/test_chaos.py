@@ -168,6 +168,6 @@ def test_demo_under_random_kills_ends_like_an_uninterrupted_run(tmp_path):
         assert ran and set(ran) == {"0"}, again.stderr[-3000:]
     after = _one_result_per_node(results)
     assert {n.key: n.result for n in after} == {n.key: n.result for n in nodes}
-    exported = _export(results)   # `rank` after a halving one stores its full snapshot anew: a new id, same ranking
+    exported = _export(results)   # the same ranking (`rank` after a halving one stores no second copy of it)
     exported["ranking"].pop("id"), expected_after["ranking"].pop("id")
     assert exported == expected_after

@@ -184,8 +184,9 @@ def print_ranking(config, outcome: dict, stream=None) -> None:
         if not spent or spent["strategy"] == "full":   # a budgeted run's means are not all at the full schedule
             print(noise_ceiling_line(outcome.get("noise_ceiling")), file=stream)
     if spent and (partial or spent["strategy"] != "full"):
+        times = f" x {spent['replicates']} replicates" if spent.get("replicates") else ""
         print(f"budget {spent['strategy']}: {spent['iterations_spent']:,} of {spent['iterations_full']:,} "
-              f"iterations x batch ({spent['fraction']:.0%})", file=stream)
+              f"iterations x batch{times} ({spent['fraction']:.0%})", file=stream)
     fid = outcome.get("fidelity")
     if fid:
         tau = "-" if fid["kendall_tau"] is None else f"{fid['kendall_tau']:.2f}"
