@@ -53,6 +53,9 @@ def kept_checkpoint(out_dir, iteration: int) -> Path:
     return Path(out_dir) / f"iter_{int(iteration)}.pt"
 
 
+# called at a pause with (iteration, kept checkpoint): None stops, (out_dir, stop_at) goes on in process
+Pause = Callable[[int, Path], "tuple[Path, int | None] | None"]
+
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 CLIP_MODES = ("value", "norm", "none")
 
@@ -346,7 +349,7 @@ class JsonLog:
 # --- the loop -----------------------------------------------------------------------------------------------
 
 def train(config: TrainConfig, dataset, out_dir, progress: Callable[[int, int, float], None] | None = None,
-          transform=None, superpixel_cache=None) -> TrainResult:
+          transform=None, superpixel_cache=None, pause: Pause | None = None) -> TrainResult:
     """Train (or resume) one model; returns the final checkpoint `out_dir/final.pt`.
 
     `dataset` follows the StereoDataset interface; its augmentation is set here to `transform` (default:
@@ -354,18 +357,27 @@ def train(config: TrainConfig, dataset, out_dir, progress: Callable[[int, int, f
     every iteration on rank 0. Rerunning with the same `out_dir` resumes from its last checkpoint (or returns
     at once when `final.pt` is complete). Models with `needs_superpixels` get LSC labels of each left image,
     cached in `superpixel_cache` (default: `out_dir/../superpixel-cache`, never the dataset root).
+
+    `pause(iteration, kept)` (single process only) is called when `stop_at` is reached, after `iter_<n>.pt` and
+    `last.pt` are saved: None returns as without it; `(new_out_dir, new_stop_at)` goes on in this process from the
+    state in memory into `new_out_dir` up to `new_stop_at` (None: to the end), exactly as a run resumed there from
+    `kept` would (the data stream is positional, the RNG states are the saved ones); the log and the trackers
+    are opened afresh in the new folder. The result is the last segment's.
     """
     out_dir = Path(out_dir)
     use_cuda = torch.cuda.is_available() and (config.device is None or str(config.device).startswith("cuda"))
     info = distributed.setup(use_cuda)
+    if pause is not None and info.enabled:
+        raise TrainingError("pause (continuing a paused run in process) needs a single process, not DDP")
     try:
         with torch.random.fork_rng(devices=[torch.cuda.current_device()] if use_cuda else []):
-            return _train(config, dataset, out_dir, progress, transform, info, use_cuda, superpixel_cache)
+            return _train(config, dataset, out_dir, progress, transform, info, use_cuda, superpixel_cache, pause)
     finally:
         distributed.cleanup(info)
 
 
-def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superpixel_cache=None) -> TrainResult:
+def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superpixel_cache=None,
+           pause: Pause | None = None) -> TrainResult:
     config.validate(info.world_size)
     device = torch.device(config.device or (f"cuda:{info.local_rank}" if use_cuda else "cpu"))
     if config.amp and device.type != "cuda":
@@ -433,18 +445,23 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
     if getattr(bare, "needs_superpixels", False):  # labels of the full-resolution left image, cut with the crop
         transform = Compose([AddSuperpixels(superpixel_cache or out_dir.parent / SUPERPIXEL_CACHE), transform])
     data = dataset.with_transform(transform)
-    sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, stop, info.rank, info.world_size)
     keep_freed_memory()  # reuse freed memory: the model's large activations (and decoding when workers == 0)
-    loader = DataLoader(data, batch_sampler=sampler, num_workers=config.workers, collate_fn=collate,
-                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed),
-                        worker_init_fn=init_loader_worker)
 
-    if info.is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    log = JsonLog(out_dir / LOG, start, info.is_main)
-    trackers = (open_trackers(out_dir, tensorboard=config.tensorboard, mlflow=config.mlflow,
-                              params={k: v for k, v in _plain(config.to_dict()).items() if k != "mlflow"})
-                if info.is_main else [])
+    def segment(start: int, stop: int):
+        """The loader, log and trackers of iterations start..stop into out_dir (a fresh run's, also when a
+        paused run goes on in process: the sampler is positional and the loader's generator freshly seeded)."""
+        sampler = StreamBatchSampler(data, config.seed, config.batch_size, start, stop, info.rank, info.world_size)
+        loader = DataLoader(data, batch_sampler=sampler, num_workers=config.workers, collate_fn=collate,
+                            pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed),
+                            worker_init_fn=init_loader_worker)
+        if info.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        log = JsonLog(out_dir / LOG, start, info.is_main)
+        trackers = (open_trackers(out_dir, tensorboard=config.tensorboard, mlflow=config.mlflow,
+                                  params={k: v for k, v in _plain(config.to_dict()).items() if k != "mlflow"})
+                    if info.is_main else [])
+        return loader, log, trackers
+
     autocast = (torch.autocast("cuda", dtype=AMP_DTYPES[config.amp]) if config.amp else nullcontext())
 
     def save(path: Path, iteration: int) -> None:
@@ -462,53 +479,72 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
                                "loss": last_loss, "seconds": seconds, "config": _plain(config.to_dict())}, path)
 
     model.train()
-    window_start, window_iters = time.perf_counter(), 0
-    done, tick = start, time.perf_counter()
-    try:
-        for iteration, batch in zip(range(start, stop), loader):
-            loss = compute_loss(runner, bare, batch, device, config.max_disp, autocast, channels_last)
-            summed = distributed.all_reduce_sum(loss.detach().float().clone(), info)
-            mean_loss = float(summed) / info.world_size
-            if not math.isfinite(mean_loss):
-                kept = _find_resume(out_dir)
-                log.write({"iter": iteration + 1, "loss": None, "error": "non-finite loss", "time": time.time()})
-                raise TrainingError(f"non-finite loss ({mean_loss}) at iteration {iteration + 1} of {config.iters}; "
-                                    f"training stopped, last good checkpoint: {kept or 'none'}")
-            optimizer_step(loss, model, optimizer, scaler, config.clip_value, config.clip_mode, config.max_norm)
-            lr = scheduler.get_last_lr()[0]
-            scheduler.step()
-            done, last_loss = iteration + 1, mean_loss
-            now = time.perf_counter()
-            seconds, tick = seconds + now - tick, now
-            window_iters += 1
-            if done % config.log_every == 0 or done == config.iters:
-                it_s = window_iters / max(now - window_start, 1e-9)
-                record = {"iter": done, "loss": mean_loss, "lr": lr, "it_s": it_s,
-                          "eta_s": (config.iters - done) / it_s, "time": time.time()}
-                log.write(record)
-                for tracker in trackers:
-                    tracker.log(record, done)
-                window_start, window_iters = now, 0
-            if config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.iters:
+    done, resume_rng = start, None
+    while True:
+        if resume_rng is not None:   # where a run resumed from the kept checkpoint would set it
+            _set_rng_state(resume_rng, use_cuda)
+        loader, log, trackers = segment(start, stop)
+        window_start, window_iters = time.perf_counter(), 0
+        tick = time.perf_counter()
+        try:
+            for iteration, batch in zip(range(start, stop), loader):
+                loss = compute_loss(runner, bare, batch, device, config.max_disp, autocast, channels_last)
+                summed = distributed.all_reduce_sum(loss.detach().float().clone(), info)
+                mean_loss = float(summed) / info.world_size
+                if not math.isfinite(mean_loss):
+                    kept = _find_resume(out_dir)
+                    log.write({"iter": iteration + 1, "loss": None, "error": "non-finite loss", "time": time.time()})
+                    raise TrainingError(f"non-finite loss ({mean_loss}) at iteration {iteration + 1} of {config.iters}; "
+                                        f"training stopped, last good checkpoint: {kept or 'none'}")
+                optimizer_step(loss, model, optimizer, scaler, config.clip_value, config.clip_mode, config.max_norm)
+                lr = scheduler.get_last_lr()[0]
+                scheduler.step()
+                done, last_loss = iteration + 1, mean_loss
+                now = time.perf_counter()
+                seconds, tick = seconds + now - tick, now
+                window_iters += 1
+                if done % config.log_every == 0 or done == config.iters:
+                    it_s = window_iters / max(now - window_start, 1e-9)
+                    record = {"iter": done, "loss": mean_loss, "lr": lr, "it_s": it_s,
+                              "eta_s": (config.iters - done) / it_s, "time": time.time()}
+                    log.write(record)
+                    for tracker in trackers:
+                        tracker.log(record, done)
+                    window_start, window_iters = now, 0
+                if config.checkpoint_every and done % config.checkpoint_every == 0 and done < config.iters:
+                    save(out_dir / LAST, done)
+                if done in config.keep_at and done < stop:
+                    save(kept_checkpoint(out_dir, done), done)
+                if progress is not None and info.is_main:
+                    progress(done, config.iters, mean_loss)
+            if done < config.iters:  # paused at stop_at: the kept checkpoint, and last.pt for the continuation
+                kept = kept_checkpoint(out_dir, done)
+                save(kept, done)
                 save(out_dir / LAST, done)
-            if done in config.keep_at and done < stop:
-                save(kept_checkpoint(out_dir, done), done)
-            if progress is not None and info.is_main:
-                progress(done, config.iters, mean_loss)
-        if done < config.iters:  # paused at stop_at: the kept checkpoint, and last.pt for the continuation
-            kept = kept_checkpoint(out_dir, done)
-            save(kept, done)
-            save(out_dir / LAST, done)
-        else:
-            kept = out_dir / FINAL
-            save(kept, done)
-            if done in config.keep_at:
-                save(kept_checkpoint(out_dir, done), done)
-    except BaseException:
+                resume_rng = _rng_state(use_cuda)
+            else:
+                kept = out_dir / FINAL
+                save(kept, done)
+                if done in config.keep_at:
+                    save(kept_checkpoint(out_dir, done), done)
+        except BaseException:
+            for tracker in trackers:
+                tracker.finish({"ok": False, "final_loss": last_loss})
+            raise
         for tracker in trackers:
-            tracker.finish({"ok": False, "final_loss": last_loss})
-        raise
-    for tracker in trackers:
-        tracker.finish({"ok": True, "final_loss": last_loss, "train_seconds": seconds, "checkpoint": kept})
+            tracker.finish({"ok": True, "final_loss": last_loss, "train_seconds": seconds, "checkpoint": kept})
+        if done >= config.iters or pause is None:
+            break
+        follow = pause(done, kept)
+        if follow is None:
+            break
+        distributed.barrier(info)
+        new_dir, new_stop = follow
+        config = dataclasses.replace(config, stop_at=new_stop)
+        config.validate(info.world_size)
+        out_dir, start = Path(new_dir), done
+        stop = config.iters if new_stop is None else int(new_stop)
+        if stop <= start:
+            raise TrainingError(f"a paused run at iteration {start} cannot go on to stop_at={new_stop}")
     distributed.barrier(info)
     return TrainResult(kept, done, last_loss, seconds)

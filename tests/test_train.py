@@ -104,6 +104,50 @@ def test_stopping_at_a_fraction_and_continuing_later_gives_the_uninterrupted_wei
     assert [r["iter"] for r in log] == [1, 2, 3, 4, 5, 6]
 
 
+def test_segments_continued_in_process_equal_an_uninterrupted_run_and_a_chain_of_fresh_runs(tmp_path):
+    """`pause` goes on from memory into the next segment's folder: the same weights as one run and as the chain
+    of separate runs (each resuming the previous segment's kept checkpoint, as the orchestrator's segments do)."""
+    import os
+    data = synthetic_dataset(3, 32, 64, 32)
+    full = train(tiny_config(), data, tmp_path / "full", transform=shift_and_gain)
+    # the chain of fresh runs: segment folders s2, s4, then the model's own folder
+    chain = [(tmp_path / "chain" / "s2", 2), (tmp_path / "chain" / "s4", 4), (tmp_path / "chain" / "end", None)]
+    previous = None
+    for folder, stop in chain:
+        folder.mkdir(parents=True)
+        if previous is not None:
+            os.link(previous, folder / "last.pt")
+        done = train(tiny_config(stop_at=stop, workers=1), data, folder, transform=shift_and_gain)
+        previous = done.checkpoint
+    # one process: pauses at 2 and 4 hand over to the next folder
+    links = [(tmp_path / "one" / "s4", 4), (tmp_path / "one" / "end", None)]
+    calls = []
+
+    def pause(iteration, kept):
+        calls.append((iteration, kept))
+        return links.pop(0) if links else None
+    one = train(tiny_config(stop_at=2), data, tmp_path / "one" / "s2", transform=shift_and_gain, pause=pause)
+    assert calls == [(2, tmp_path / "one" / "s2" / "iter_2.pt"), (4, tmp_path / "one" / "s4" / "iter_4.pt")]
+    assert one.iters == 6 and one.checkpoint == tmp_path / "one" / "end" / "final.pt"
+    assert one.final_loss == full.final_loss
+    a, b, c = final_state(tmp_path / "full"), torch.load(previous, weights_only=True), final_state(tmp_path / "one" / "end")
+    for x in (b, c):
+        assert states_equal(a["model_state"], x["model_state"])
+        for sa, sx in zip(a["optimizer"]["state"].values(), x["optimizer"]["state"].values()):
+            assert all(torch.equal(sa[k], sx[k]) for k in ("exp_avg", "exp_avg_sq"))
+    for seg, stop in (("s2", 2), ("s4", 4)):        # each segment's kept checkpoint is the fresh chain's
+        mine = torch.load(tmp_path / "one" / seg / f"iter_{stop}.pt", weights_only=True)
+        theirs = torch.load(tmp_path / "chain" / seg / f"iter_{stop}.pt", weights_only=True)
+        assert states_equal(mine["model_state"], theirs["model_state"]) and mine["iteration"] == stop
+        assert mine["config"]["stop_at"] == theirs["config"]["stop_at"] == stop
+    logs = {seg: [json.loads(line)["iter"] for line in (tmp_path / "one" / seg / "log.jsonl").read_text().splitlines()]
+            for seg in ("s2", "s4", "end")}
+    assert logs == {"s2": [1, 2], "s4": [3, 4], "end": [5, 6]}
+    # a pause answered None stops there, as without a callback
+    stopped = train(tiny_config(stop_at=2), data, tmp_path / "none", transform=shift_and_gain, pause=lambda i, k: None)
+    assert stopped.iters == 2 and stopped.checkpoint == tmp_path / "none" / "iter_2.pt"
+
+
 def test_resuming_with_another_recipe_is_refused(tmp_path):
     data = synthetic_dataset(2, 32, 64, 32)
     train(tiny_config(iters=2), data, tmp_path, transform=shift_and_gain)
