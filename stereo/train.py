@@ -53,8 +53,8 @@ def kept_checkpoint(out_dir, iteration: int) -> Path:
     return Path(out_dir) / f"iter_{int(iteration)}.pt"
 
 
-# called at a pause with (iteration, kept checkpoint): None stops, (out_dir, stop_at) goes on in process
-Pause = Callable[[int, Path], "tuple[Path, int | None] | None"]
+# called at a pause with the paused segment's TrainResult: None stops, (out_dir, config) goes on in process
+Pause = Callable[["TrainResult"], "tuple[Path, TrainConfig] | None"]
 
 AMP_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 CLIP_MODES = ("value", "norm", "none")
@@ -358,11 +358,12 @@ def train(config: TrainConfig, dataset, out_dir, progress: Callable[[int, int, f
     at once when `final.pt` is complete). Models with `needs_superpixels` get LSC labels of each left image,
     cached in `superpixel_cache` (default: `out_dir/../superpixel-cache`, never the dataset root).
 
-    `pause(iteration, kept)` (single process only) is called when `stop_at` is reached, after `iter_<n>.pt` and
-    `last.pt` are saved: None returns as without it; `(new_out_dir, new_stop_at)` goes on in this process from the
-    state in memory into `new_out_dir` up to `new_stop_at` (None: to the end), exactly as a run resumed there from
-    `kept` would (the data stream is positional, the RNG states are the saved ones); the log and the trackers
-    are opened afresh in the new folder. The result is the last segment's.
+    `pause(result)` (single process only; `result`: the paused segment's `TrainResult`) is called when `stop_at`
+    is reached, after `iter_<n>.pt` and `last.pt` are saved: None returns as without it; `(new_out_dir,
+    new_config)` (the same recipe: only runtime fields such as `stop_at` may differ; None for the end) goes on
+    in this process from the state in memory into `new_out_dir`, exactly as a run resumed there from the kept
+    checkpoint would (the data stream is positional, the RNG states are the saved ones); the log and the
+    trackers are opened afresh in the new folder. The result is the last segment's.
     """
     out_dir = Path(out_dir)
     use_cuda = torch.cuda.is_available() and (config.device is None or str(config.device).startswith("cuda"))
@@ -535,16 +536,18 @@ def _train(config, dataset, out_dir, progress, transform, info, use_cuda, superp
             tracker.finish({"ok": True, "final_loss": last_loss, "train_seconds": seconds, "checkpoint": kept})
         if done >= config.iters or pause is None:
             break
-        follow = pause(done, kept)
+        follow = pause(TrainResult(kept, done, last_loss, seconds))
         if follow is None:
             break
         distributed.barrier(info)
-        new_dir, new_stop = follow
-        config = dataclasses.replace(config, stop_at=new_stop)
-        config.validate(info.world_size)
-        out_dir, start = Path(new_dir), done
-        stop = config.iters if new_stop is None else int(new_stop)
+        new_dir, new_config = follow
+        new_config.validate(info.world_size)
+        if _plain(new_config.result_fields()) != _plain(config.result_fields()):
+            raise TrainingError(f"the run paused at iteration {done} in {out_dir} cannot go on into {new_dir} with "
+                                f"another recipe")
+        config, out_dir, start = new_config, Path(new_dir), done
+        stop = config.iters if config.stop_at is None else config.stop_at
         if stop <= start:
-            raise TrainingError(f"a paused run at iteration {start} cannot go on to stop_at={new_stop}")
+            raise TrainingError(f"a run paused at iteration {start} cannot go on to stop_at={stop}")
     distributed.barrier(info)
     return TrainResult(kept, done, last_loss, seconds)

@@ -120,11 +120,11 @@ def test_segments_continued_in_process_equal_an_uninterrupted_run_and_a_chain_of
         done = train(tiny_config(stop_at=stop, workers=1), data, folder, transform=shift_and_gain)
         previous = done.checkpoint
     # one process: pauses at 2 and 4 hand over to the next folder
-    links = [(tmp_path / "one" / "s4", 4), (tmp_path / "one" / "end", None)]
+    links = [(tmp_path / "one" / "s4", tiny_config(stop_at=4)), (tmp_path / "one" / "end", tiny_config(workers=1))]
     calls = []
 
-    def pause(iteration, kept):
-        calls.append((iteration, kept))
+    def pause(paused):
+        calls.append((paused.iters, paused.checkpoint))
         return links.pop(0) if links else None
     one = train(tiny_config(stop_at=2), data, tmp_path / "one" / "s2", transform=shift_and_gain, pause=pause)
     assert calls == [(2, tmp_path / "one" / "s2" / "iter_2.pt"), (4, tmp_path / "one" / "s4" / "iter_4.pt")]
@@ -143,8 +143,11 @@ def test_segments_continued_in_process_equal_an_uninterrupted_run_and_a_chain_of
     logs = {seg: [json.loads(line)["iter"] for line in (tmp_path / "one" / seg / "log.jsonl").read_text().splitlines()]
             for seg in ("s2", "s4", "end")}
     assert logs == {"s2": [1, 2], "s4": [3, 4], "end": [5, 6]}
+    with pytest.raises(TrainingError, match="another recipe"):   # the next folder must be the same run's
+        train(tiny_config(stop_at=2), data, tmp_path / "other", transform=shift_and_gain,
+              pause=lambda paused: (tmp_path / "other2", tiny_config(lr=2e-3)))
     # a pause answered None stops there, as without a callback
-    stopped = train(tiny_config(stop_at=2), data, tmp_path / "none", transform=shift_and_gain, pause=lambda i, k: None)
+    stopped = train(tiny_config(stop_at=2), data, tmp_path / "none", transform=shift_and_gain, pause=lambda paused: None)
     assert stopped.iters == 2 and stopped.checkpoint == tmp_path / "none" / "iter_2.pt"
 
 

@@ -25,6 +25,9 @@ EXECUTOR = Section("Where nodes run (runtime only: never part of a node's key)."
                              "number", nullable=True, schema={"exclusiveMinimum": 0}),
     "max_attempts": Key("how often a node whose job vanished is started in all (each time from its last "
                         "checkpoint)", "integer", schema={"minimum": 1}),
+    "hold_seconds": Key("how long the process of a training's finished segment waits for the next segment, to "
+                        "go on in the same process (local executor; 0: a new process per segment)", "number",
+                        schema={"minimum": 0}),
     "slurm": Key("options of the Slurm executor (checked whatever the kind)", "object", nullable=True,
                  schema=_slurm_keys),
 })
@@ -61,8 +64,16 @@ def parse_executor(r: Reader, value, path) -> ExecutorConfig:
         threads=None if v.get("threads") is None else r.integer(v["threads"], path + ("threads",), minimum=1),
         lease_seconds=lease, heartbeat_seconds=heartbeat,
         max_attempts=r.integer(v.get("max_attempts", 3), path + ("max_attempts",), minimum=1),
+        hold_seconds=_hold(r, v.get("hold_seconds", 600.0), path + ("hold_seconds",)),
         slurm=slurm_options(r, v.get("slurm"), path + ("slurm",)))
 
+
+
+def _hold(r: Reader, value, path) -> float:
+    seconds = r.number(value, path)
+    if not 0 <= seconds < float("inf"):
+        r.fail(path, f"must be 0 or more seconds, got {seconds:g}")
+    return seconds
 
 
 def slurm_options(r: Reader, value, path) -> dict:

@@ -144,7 +144,8 @@ class ExecutorConfig:
     executor the GPUs this machine has (0 without any), on Slurm 1; `slots`: concurrent CPU runs; `threads`:
     torch threads per run; `lease_seconds`: how long a claim lives without a heartbeat (below it:
     `heartbeat_seconds`); `max_attempts`: how often a node whose job vanished (killed, fork server dead, lost by
-    Slurm) is started in all, each time from its last checkpoint; `slurm`: options for the Slurm executor."""
+    Slurm) is started in all, each time from its last checkpoint; `hold_seconds`: how long a training's process
+    waits after a segment for the next one (local; 0: a process per segment); `slurm`: the Slurm options."""
 
     kind: str = "local"
     gpus_asked: int | None = None
@@ -153,6 +154,7 @@ class ExecutorConfig:
     lease_seconds: float = 60.0
     heartbeat_seconds: float | None = None
     max_attempts: int = 3
+    hold_seconds: float = 600.0
     slurm: Mapping[str, Any] = field(default_factory=dict)
 
     @property

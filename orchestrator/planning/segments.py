@@ -8,6 +8,9 @@ and runs while the next segment trains, so it costs the training nothing but its
 so the chain's final weights are an uninterrupted run's, and the model node's key is the one it has without
 any intermediate evaluation: stopping a training early, or continuing it later, never changes a key.
 Keys: a segment is (model key, iteration); its evaluation is (model key, iteration, benchmark, ...).
+Each link is its own node with its own run folder; on the local executor the process is reused: a segment's job
+parks after its result and is handed the next link (`running.executors.base`, `running.jobs`), so a chain
+trains in one process, one warm start, and its weights are those of the chain of fresh processes.
 """
 from __future__ import annotations
 

@@ -6,6 +6,11 @@ and ends with `RUN_DIR/result.json` (atomically). It never touches the store: co
 Trainings resume from the last checkpoint in RUN_DIR; a lock on RUN_DIR keeps two processes from ever
 training into the same folder at once. Each attempt is logged in `RUN_DIR/attempts.jsonl` with the
 checkpoints it found, which shows whether a run resumed or started from scratch.
+
+A segment's job goes on into the next link in the same process when the executor hands it over (`_Chain`;
+the protocol is in `executors.base`): it writes the segment's result.json, parks, and on a handoff takes the
+next folder's lock, records its attempt there (same pid) and trains on from memory (`stereo.train`'s `pause`),
+exactly as a fresh job resuming that folder would.
 """
 from __future__ import annotations
 
@@ -22,7 +27,8 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
-from orchestrator.running.executors.base import RESULT_FILE, TASK_FILE, write_json_atomic
+from orchestrator.running.executors.base import (HANDOFF_FILE, HOLD_ENV, JOB_LOG, PARKED_FILE, RESULT_FILE, TAKEN_FILE,
+                                                 TASK_FILE, continues, read_json, write_json_atomic)
 from orchestrator.running.external import run_external_predictions, run_external_training
 from stereo import pseudo
 from stereo.datasets import build_dataset
@@ -45,14 +51,16 @@ def handles(*kinds: str):
     return wrap
 
 
-def run_node(spec: dict, run_dir) -> dict:
-    """Run one node described by `spec` (its dependencies' outputs under spec["inputs"]); returns its outputs."""
+def run_node(spec: dict, run_dir, pause=None) -> dict:
+    """Run one node described by `spec` (its dependencies' outputs under spec["inputs"]); returns its outputs.
+    `pause` (a segment only; `_Chain.pause`): called with a paused segment's outputs, it returns the next link's
+    (run folder, spec) to go on with in process, or None."""
     run_dir = Path(run_dir)
     try:
         handler = HANDLERS[spec["kind"]]
     except KeyError:
         raise StereoError(f"unknown node kind {spec.get('kind')!r}; known: {', '.join(sorted(HANDLERS))}") from None
-    return handler(spec, run_dir)
+    return handler(spec, run_dir, pause=pause) if pause is not None else handler(spec, run_dir)
 
 
 def _input(spec: dict, key: str | None) -> dict:
@@ -144,7 +152,7 @@ def partial_pretrain(spec: dict, ckpt: Path, run_dir: Path) -> Path:
 
 
 @handles("pretrain", "finetune", "mix", "segment")
-def train_node(spec: dict, run_dir: Path) -> dict:
+def train_node(spec: dict, run_dir: Path, pause=None) -> dict:
     """Train (or resume) a model; a classical model without parameters is passed through untrained. A segment
     (`stop_at`) continues the previous segment's checkpoint (`resume`) and pauses at its iteration."""
     model = spec["model"]
@@ -164,14 +172,36 @@ def train_node(spec: dict, run_dir: Path) -> dict:
         checkpoint = run_external_training(model, dataset, Path(init) if init else None, int(schedule["iters"]),
                                            run_dir, seed=int(spec.get("seed", 0)))
         return {"checkpoint": str(checkpoint), "iters": int(schedule["iters"]), "external": True}
-    from stereo.train import TrainConfig, train
+    from stereo.train import train
+    config = _train_config(spec, run_dir, init)
+    _torch_threads()
+    if spec.get("resume"):
+        continue_from(_input(spec, spec["resume"])["checkpoint"], run_dir)
+    on_pause = None
+    if pause is not None:
+        def on_pause(paused):
+            follow = pause(_train_outputs(paused))
+            if follow is None:
+                return None
+            next_dir, next_spec = follow
+            continue_from(_input(next_spec, next_spec["resume"])["checkpoint"], next_dir)
+            return next_dir, _train_config(next_spec, next_dir, init)
+    return _train_outputs(train(config, dataset, run_dir, pause=on_pause))
+
+
+def _train_outputs(result) -> dict:
+    return {"checkpoint": str(result.checkpoint), "iters": int(result.iters), "final_loss": float(result.final_loss),
+            "train_seconds": float(result.seconds)}
+
+
+def _train_config(spec: dict, run_dir: Path, init: str | None):
+    """The `stereo.train.TrainConfig` of a training node (a segment pauses at its `stop_at`)."""
+    from stereo.train import TrainConfig
+    model, schedule = spec["model"], dict(spec["schedule"])
     allowed = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(schedule) - allowed)
     if unknown:
         raise TrainingError(f"schedule keys {unknown} are not training options; known: {', '.join(sorted(allowed))}")
-    _torch_threads()
-    if spec.get("resume"):
-        continue_from(_input(spec, spec["resume"])["checkpoint"], run_dir)
     schedule["stop_at"] = spec.get("stop_at")
     tracking = spec.get("tracking") or {}
     if tracking.get("tensorboard") is not None:
@@ -179,11 +209,8 @@ def train_node(spec: dict, run_dir: Path) -> dict:
     if tracking.get("mlflow"):
         schedule["mlflow"] = {**tracking["mlflow"], "key": Path(run_dir).name,
                               "params": {"datasets": [d.get("name") for d in spec["datasets"]]}}
-    config = TrainConfig(model=_model_name(model), model_args=dict(model.get("args") or {}), init=init,
-                         seed=int(spec.get("seed", 0)), **schedule)
-    result = train(config, dataset, run_dir)
-    return {"checkpoint": str(result.checkpoint), "iters": int(result.iters), "final_loss": float(result.final_loss),
-            "train_seconds": float(result.seconds)}
+    return TrainConfig(model=_model_name(model), model_args=dict(model.get("args") or {}), init=init,
+                       seed=int(spec.get("seed", 0)), **schedule)
 
 
 @handles("evaluate")
@@ -257,11 +284,95 @@ def _lock(run_dir: Path):
     return fh
 
 
-def _record_attempt(run_dir: Path) -> None:
+def _record_attempt(run_dir: Path, **extra) -> None:
     checkpoints = sorted(p.name for p in run_dir.glob("*.pt"))
     with open(run_dir / ATTEMPTS_FILE, "a") as fh:
         fh.write(json.dumps({"event": "start", "time": time.time(), "pid": os.getpid(), "host": socket.gethostname(),
-                             "checkpoints": checkpoints}) + "\n")
+                             "checkpoints": checkpoints, **extra}) + "\n")
+
+
+def _finished(result: dict, started: float) -> dict:
+    return dict(result, seconds=time.time() - started, host=socket.gethostname())
+
+
+class _Chain:
+    """The links of one training this process runs: the folder it works in now, with its task and lock. At a
+    segment's pause (`pause`) it writes that folder's result, parks, and waits `hold` seconds for a handoff
+    (`executors.base`); None when it stops, else the next link's (run folder, spec)."""
+
+    def __init__(self, run_dir: Path, task: dict, lock, hold: float, poll: float = 0.05):
+        self.run_dir, self.task, self.lock, self.hold, self.poll = run_dir, task, lock, hold, poll
+        self.started = time.time()
+        self.written = False      # this folder's result.json is written (at the pause)
+
+    def pause(self, outputs: dict) -> tuple[Path, dict] | None:
+        run_dir = self.run_dir
+        write_json_atomic(run_dir / RESULT_FILE, _finished({"status": "ok", "outputs": outputs}, self.started))
+        self.written = True
+        if self.lock is not None:
+            self.lock.close()
+            self.lock = None
+        _free_cached_gpu_memory()
+        write_json_atomic(run_dir / PARKED_FILE, {"pid": os.getpid(), "key": self.task["key"], "time": time.time()})
+        handoff = self._wait(run_dir)
+        for name in (HANDOFF_FILE, TAKEN_FILE, PARKED_FILE):
+            (run_dir / name).unlink(missing_ok=True)
+        if not handoff or handoff.get("stop") or not handoff.get("run_dir"):
+            return None
+        next_dir = Path(handoff["run_dir"]).resolve()
+        task = read_json(next_dir / TASK_FILE)
+        if task is None or not continues(task["spec"], self.task["key"], self.task["spec"]):
+            print(f"handoff to {next_dir} refused: its task does not continue {self.task['key']}", file=sys.stderr)
+            return None
+        self.lock = _lock(next_dir)
+        self.run_dir, self.task, self.written, self.started = next_dir, task, False, time.time()
+        os.chdir(next_dir)
+        _log_to(next_dir / JOB_LOG)
+        _record_attempt(next_dir, handoff_from=run_dir.name)
+        return next_dir, task["spec"]
+
+    def _wait(self, run_dir: Path) -> dict | None:
+        """The handoff for `run_dir`, or None when `hold` seconds pass first (parked.json renamed away by us)."""
+        deadline = time.monotonic() + self.hold
+        while True:
+            found = read_json(run_dir / HANDOFF_FILE)
+            if found is not None:
+                return found
+            if time.monotonic() > deadline:
+                try:
+                    os.rename(run_dir / PARKED_FILE, run_dir / TAKEN_FILE)
+                    return None                       # nobody took it: the wait is over
+                except FileNotFoundError:             # an executor took it just now: its handoff is on the way
+                    deadline = time.monotonic() + 30.0
+            time.sleep(self.poll)
+
+
+def _free_cached_gpu_memory() -> None:
+    """While parked, give the GPU's cached blocks back (the model and optimizer stay)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.empty_cache()
+
+
+def _log_to(path: Path) -> None:
+    """Send this process's stdout and stderr to `path` (appended): the next link's job.log."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
+def _hold_seconds(task: dict) -> float:
+    """How long this job waits at a segment's end for the next link: `HOLD_ENV` (the executor sets it), for a
+    single-process trainable segment only (DDP ranks and external trainers end as before)."""
+    if task.get("kind") != "segment" or int(os.environ.get("WORLD_SIZE", "1")) != 1:
+        return 0.0
+    try:
+        return max(0.0, float(os.environ.get(HOLD_ENV) or 0))
+    except ValueError:
+        return 0.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -277,23 +388,23 @@ def main(argv: list[str] | None = None) -> int:
     task = json.loads((run_dir / TASK_FILE).read_text())
     if rank0:
         _record_attempt(run_dir)
-    start = time.time()
+    hold = _hold_seconds(task) if rank0 else 0.0
+    chain = _Chain(run_dir, task, lock, hold)
     try:
-        outputs = run_node(task["spec"], run_dir)
+        outputs = run_node(task["spec"], run_dir, pause=chain.pause if hold > 0 else None)
         result = {"status": "ok", "outputs": outputs}
     except StereoError as exc:
         result = {"status": "error", "error": f"{type(exc).__name__}: {exc}"}
     except Exception as exc:  # a bug or a crash in a node: stored with its traceback, the others go on
         tb = traceback.format_exc(limit=8)
         result = {"status": "error", "error": f"{type(exc).__name__}: {exc}\n{tb}"}
-    result["seconds"] = time.time() - start
-    result["host"] = socket.gethostname()
-    if rank0:
-        write_json_atomic(run_dir / RESULT_FILE, result)
+    result = _finished(result, chain.started)
+    if rank0 and not chain.written:   # a parked segment that was not handed on has its result already
+        write_json_atomic(chain.run_dir / RESULT_FILE, result)
     if result["status"] != "ok":
         print(result["error"], file=sys.stderr)
-    if lock is not None:
-        lock.close()
+    if chain.lock is not None:
+        chain.lock.close()
     return 0 if result["status"] == "ok" else 1
 
 

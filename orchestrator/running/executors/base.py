@@ -4,6 +4,13 @@ orchestrator submitted (its id is stored on the node).
 
 A job runs `python -m orchestrator.running.jobs RUN_DIR`: it reads `RUN_DIR/task.json`, writes only into RUN_DIR and
 ends by writing `RUN_DIR/result.json` atomically. The orchestrator reads that file and records it in the store.
+
+One job, several segments (`orchestrator.planning.segments`): a job whose segment finished writes its
+result.json, then `parked.json` ({pid, key}) and waits up to `HOLD_ENV` seconds (`executor.hold_seconds`) for
+`handoff.json` in the same folder: {"run_dir": the next link's folder} (whose task.json `continues` it) goes on
+training in the same process, {"stop": true} ends it. Whoever hands off first renames parked.json away (the
+job does the same when its wait runs out), so a handoff and an expiry never both win. Correctness never
+depends on it: a fresh job resumes the same segment exactly from its checkpoint.
 """
 from __future__ import annotations
 
@@ -20,6 +27,11 @@ from typing import Any
 TASK_FILE = "task.json"
 RESULT_FILE = "result.json"
 JOB_LOG = "job.log"
+PARKED_FILE = "parked.json"      # a finished segment's job waits here for the next link (pid, key)
+HANDOFF_FILE = "handoff.json"    # what it waits for: {"run_dir": next link's folder} or {"stop": true}
+TAKEN_FILE = ".parked.taken"     # parked.json renamed by the one (executor or expiring job) that ends the wait
+HOLD_ENV = "ORCHESTRATOR_HOLD"   # seconds a finished segment's job waits for its next link (unset or 0: none)
+CHAIN_FIELDS = ("model", "init", "datasets", "synth", "schedule", "seed")
 
 
 class JobState(str, Enum):
@@ -51,7 +63,8 @@ class Task:
     def write(self) -> Path:
         """Write `task.json` (atomically) into the run folder, which the job reads."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / RESULT_FILE).unlink(missing_ok=True)  # a new attempt: the old outcome no longer holds
+        for stale in (RESULT_FILE, PARKED_FILE, HANDOFF_FILE, TAKEN_FILE):  # a new attempt: the old outcome and
+            (self.run_dir / stale).unlink(missing_ok=True)                   # any old wait no longer hold
         return write_json_atomic(self.run_dir / TASK_FILE, {"key": self.key, "kind": self.kind, "name": self.name,
                                                              "spec": self.spec})
 
@@ -71,12 +84,28 @@ def write_json_atomic(path: Path, obj: Any) -> Path:
     return path
 
 
-def read_result(run_dir: Path) -> dict | None:
-    """The job's result.json, or None when it has not (completely) been written."""
+def continues(spec: dict, previous_key: str, previous_spec: dict) -> bool:
+    """Whether `spec` is the next link of the training whose segment `previous_key` ran `previous_spec`: it
+    resumes that segment and trains the same model from the same start on the same data, schedule and seed."""
+    if spec.get("resume") != previous_key or spec.get("kind") not in ("segment", "finetune", "mix"):
+        return False
+    if previous_spec.get("kind") != "segment" or any(spec.get(k) != previous_spec.get(k) for k in CHAIN_FIELDS):
+        return False
+    inputs, before = spec.get("inputs") or {}, previous_spec.get("inputs") or {}
+    return all(inputs.get(k) == before.get(k) for k in [spec.get("init"), *(spec.get("synth") or {}).values()] if k)
+
+
+def read_json(path: Path) -> dict | None:
+    """A JSON file written with `write_json_atomic`, or None when it is not there (or not complete)."""
     try:
-        return json.loads((Path(run_dir) / RESULT_FILE).read_text())
+        return json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
+
+
+def read_result(run_dir: Path) -> dict | None:
+    """The job's result.json, or None when it has not (completely) been written."""
+    return read_json(Path(run_dir) / RESULT_FILE)
 
 
 def log_tail(run_dir: Path, lines: int = 20) -> str:

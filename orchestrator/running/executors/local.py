@@ -5,6 +5,14 @@ takes `gpus` of them (DDP through torch.distributed.run when more than one), an 
 every node takes one of `slots` CPU slots with `threads` torch threads. Children run in their own session
 (Ctrl-C reaches only the orchestrator, which stops them itself) and die with it (parent-death signal), so a
 killed orchestrator never leaves a training running that a restarted one would race.
+
+One process per training across its segments: a segment's job that finished parks (`executors.base`); its
+Job is then done (the scheduler records the segment) while the process lives on, holding its slot. `submit`
+of the next link (a task whose `resume` names a parked job's node and `continues` it) hands the task to that
+process instead of starting one: the new Job tracks the same pid and takes over its slot. A parked process
+keeps its slot only while nothing else needs it: when a task cannot be placed, the longest-parked process is
+told to stop (`free_for`), so one slot never deadlocks (the evaluations of segment n may need it before n+1).
+`close` stops every parked process; they die with the orchestrator like every child.
 """
 from __future__ import annotations
 
@@ -21,7 +29,9 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from orchestrator.running.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result
+from orchestrator.running.executors.base import (HANDOFF_FILE, HOLD_ENV, JOB_LOG, PARKED_FILE, TAKEN_FILE, Executor, Job,
+                                                 JobState, Task, continues, read_json, read_result,
+                                                 write_json_atomic)
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 PARENT_ENV = "ORCHESTRATOR_PARENT_PID"
@@ -150,6 +160,8 @@ class LocalJob(Job):
         self.pid, self.executor, self.resources, self._poll = pid, executor, resources, poll
         self.returncode: int | None = None
         self.note = ""          # how an unknown exit came about (its fork server died ...)
+        self.forked = False     # started by the fork server (whose exit reports it reads)
+        self.parked_at: float | None = None   # when its process parked after this task (monotonic)
         self._cancelled = False
         self._state: JobState | None = None
 
@@ -158,10 +170,18 @@ class LocalJob(Job):
             self.returncode = self._poll()
         return self.returncode is None
 
+    def _parked_now(self) -> bool:
+        """The process wrote this task's result and waits for the next link (parked.json names its pid)."""
+        info = read_json(self.task.run_dir / PARKED_FILE)
+        return bool(info) and info.get("pid") == self.pid and read_result(self.task.run_dir) is not None
+
     def state(self) -> JobState:
         if self._state is not None:
             return self._state
         if self._alive():
+            if self.parked_at is not None or self._parked_now():   # done: the process waits for a handoff
+                self.executor._park(self)
+                return JobState.DONE
             return JobState.RUNNING
         if self._cancelled:
             state = JobState.CANCELLED
@@ -190,6 +210,10 @@ class LocalJob(Job):
         if not self._alive():
             return
         self._cancelled = True
+        self._end(grace)
+
+    def _end(self, grace: float = 10.0) -> None:
+        """SIGTERM the process group, SIGKILL after `grace` seconds; then the state (which frees the slot)."""
         for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 10.0)):
             try:
                 os.killpg(self.pid, sig)
@@ -225,7 +249,7 @@ class LocalExecutor(Executor):
     name = "local"
 
     def __init__(self, gpu_ids: list[str] | None = None, gpus_per_run: int = 1, cpu_slots: int = 1,
-                 threads: int | None = None, python: str | None = None, warm: bool = True):
+                 threads: int | None = None, python: str | None = None, warm: bool = True, hold: float = 600.0):
         self.gpu_ids = list(gpu_ids or [])
         self.gpus_per_run = max(1, gpus_per_run) if self.gpu_ids else 0
         self.cpu_slots = max(1, cpu_slots)
@@ -234,13 +258,15 @@ class LocalExecutor(Executor):
         self._free_gpus = list(self.gpu_ids)
         self._free_cpu = self.cpu_slots
         self._jobs: dict[int, LocalJob] = {}
+        self._parked: dict[str, LocalJob] = {}   # node key -> the job whose process parked after it
+        self.hold = max(0.0, float(hold))        # seconds a finished segment's process waits for its next link
         self.warm = warm and sys.platform.startswith("linux")
         self._fork: ForkServer | None = None
 
     @classmethod
     def from_config(cls, config, gpu_ids: list[str] | None = None) -> "LocalExecutor":
         gpus, slots, threads = local_resources(config, gpu_ids)
-        return cls(gpus, config.executor.gpus, slots, threads).start()
+        return cls(gpus, config.executor.gpus, slots, threads, hold=config.executor.hold_seconds).start()
 
     def capacity(self) -> int:
         return len(self.gpu_ids) + self.cpu_slots if self.gpu_ids else self.cpu_slots
@@ -259,12 +285,70 @@ class LocalExecutor(Executor):
     def free_for(self, task: Task) -> bool:
         for job in list(self._jobs.values()):
             job.state()  # releases the resources of jobs that ended
+        if self._parked_for(task) is not None:
+            return True   # handed to the process that trained the segment it resumes: that one's slot
         n = self._wants(task)
+        while not self._fits(n) and self._parked:   # a parked process yields its slot to work that needs it
+            self._stop_parked(min(self._parked.values(), key=lambda j: j.parked_at))
+        return self._fits(n)
+
+    def _fits(self, n: int) -> bool:
         return len(self._free_gpus) >= n if n else self._free_cpu > 0
 
+    def _parked_for(self, task: Task) -> LocalJob | None:
+        job = self._parked.get(task.spec.get("resume") or "")
+        return job if job is not None and job._alive() else None
+
+    def _park(self, job: LocalJob) -> None:
+        if job.parked_at is None:
+            job.parked_at = time.monotonic()
+            self._parked[job.task.key] = job
+
+    def parked(self) -> list[LocalJob]:
+        """The jobs whose processes wait for their next link (oldest first)."""
+        return sorted(self._parked.values(), key=lambda j: j.parked_at)
+
+    def _stop_parked(self, job: LocalJob, grace: float = 10.0) -> None:
+        """End a parked process (its wait claimed, then `stop` handed to it; a signal if it does not go)."""
+        self._parked.pop(job.task.key, None)
+        run_dir = job.task.run_dir
+        try:
+            os.rename(run_dir / PARKED_FILE, run_dir / TAKEN_FILE)
+            write_json_atomic(run_dir / HANDOFF_FILE, {"stop": True})
+        except FileNotFoundError:   # its wait ran out just now: it ends by itself
+            pass
+        deadline = time.monotonic() + grace
+        while job._alive() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if job._alive():
+            job._end()
+        job.state()
+
+    def _hand_over(self, parked: LocalJob, task: Task) -> LocalJob | None:
+        """Give `task` (the next link of `parked`'s training) to its process; None when its wait just ran out."""
+        task.write()
+        old = parked.task.run_dir
+        try:
+            os.rename(old / PARKED_FILE, old / TAKEN_FILE)
+        except FileNotFoundError:
+            return None
+        write_json_atomic(old / HANDOFF_FILE, {"run_dir": str(task.run_dir), "key": task.key})
+        poll = parked._poll
+        if parked.forked and self._fork is not None and self._fork.alive():
+            poll = self._fork.poller(parked.pid, task.run_dir)   # (an orphan is found by its new folder)
+        job = LocalJob(task, parked.pid, self, parked.resources, poll)
+        job.forked, job.note = parked.forked, parked.note
+        parked._state = JobState.DONE        # its own task is done; the process is the new job's now
+        self._parked.pop(parked.task.key, None)
+        self._jobs[parked.pid] = job
+        return job
+
     def _release(self, job: LocalJob) -> None:
-        if self._jobs.pop(job.pid, None) is None:
+        if self._parked.get(job.task.key) is job:
+            del self._parked[job.task.key]
+        if self._jobs.get(job.pid) is not job:
             return
+        del self._jobs[job.pid]
         kind, value = job.resources
         if kind == "gpu":
             self._free_gpus.extend(value)
@@ -276,6 +360,7 @@ class LocalExecutor(Executor):
         env.update({k: str(v) for k, v in task.env.items()})
         env[PARENT_ENV] = str(os.getpid())
         env["PYTHONUNBUFFERED"] = "1"
+        env[HOLD_ENV] = str(self.hold)
         if gpus:
             env["CUDA_VISIBLE_DEVICES"] = ",".join(gpus)
         else:
@@ -311,6 +396,13 @@ class LocalExecutor(Executor):
         return env
 
     def submit(self, task: Task) -> LocalJob:
+        parked = self._parked_for(task)
+        if parked is not None:
+            if continues(task.spec, parked.task.key, parked.task.spec):
+                job = self._hand_over(parked, task)
+                if job is not None:
+                    return job
+            self._stop_parked(parked)   # not its continuation after all (or its wait ran out): a process of its own
         if not self.free_for(task):
             raise RuntimeError(f"no free slot for {task.name}")
         n = self._wants(task)
@@ -347,7 +439,7 @@ class LocalExecutor(Executor):
             raise
         job = LocalJob(task, pid, self, resources, poll)
         if forked:
-            job.note = "its fork server died"
+            job.note, job.forked = "its fork server died", True
         self._jobs[pid] = job
         return job
 
