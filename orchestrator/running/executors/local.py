@@ -36,6 +36,7 @@ from orchestrator.running.executors.base import (HANDOFF_FILE, HOLD_ENV, JOB_LOG
 REPO_ROOT = Path(__file__).resolve().parents[3]
 PARENT_ENV = "ORCHESTRATOR_PARENT_PID"
 UNKNOWN_EXIT = -1000   # a process that is not our child ended: gone, exit status unknown
+PARKED_UNREAD_SECONDS = 5.0   # a parked job whose result nobody read yields its slot after this all the same
 NO_JOB_ENV = ("STEREO_STORE_URL",)   # jobs never touch the store: its URL (and password) stays out of them
 
 
@@ -162,6 +163,7 @@ class LocalJob(Job):
         self.note = ""          # how an unknown exit came about (its fork server died ...)
         self.forked = False     # started by the fork server (whose exit reports it reads)
         self.parked_at: float | None = None   # when its process parked after this task (monotonic)
+        self.collected = False  # its result was read (the scheduler recorded it and may hand on the next link)
         self._cancelled = False
         self._state: JobState | None = None
 
@@ -192,6 +194,11 @@ class LocalJob(Job):
         self._state = state
         self.executor._release(self)
         return state
+
+    def result(self, timeout: float | None = None, poll: float = 0.1) -> dict:
+        out = super().result(timeout, poll)
+        self.collected = True
+        return out
 
     def exit_detail(self) -> str:
         rc = self.returncode
@@ -288,8 +295,13 @@ class LocalExecutor(Executor):
         if self._parked_for(task) is not None:
             return True   # handed to the process that trained the segment it resumes: that one's slot
         n = self._wants(task)
-        while not self._fits(n) and self._parked:   # a parked process yields its slot to work that needs it
-            self._stop_parked(min(self._parked.values(), key=lambda j: j.parked_at))
+        while not self._fits(n):   # a parked process yields its slot to work that needs it
+            # not one whose result its scheduler has not read yet: that one may be handed its next link first
+            yielding = [j for j in self._parked.values()
+                        if j.collected or time.monotonic() - j.parked_at > PARKED_UNREAD_SECONDS]
+            if not yielding:
+                break
+            self._stop_parked(min(yielding, key=lambda j: j.parked_at))
         return self._fits(n)
 
     def _fits(self, n: int) -> bool:
