@@ -303,7 +303,7 @@ class Scheduler:
             if view.version != seen_version or tick:
                 seen_version = view.version
                 blocked = self._blocked(plan, view)
-                for key in order:
+                for key in self._continuations_first(order, plan):
                     if key in self.running or key in blocked or not self._claimable(key, view):
                         continue
                     node = plan.nodes[key]
@@ -334,6 +334,15 @@ class Scheduler:
                 self.store.prune_changes(view.seq)   # prune what was consumed: a finished run leaves it short
                 return report
             time.sleep(self.poll)
+
+    def _continuations_first(self, order: list[str], plan: Plan) -> list[str]:
+        """`order`, with the nodes a parked process of the executor waits for first (the next link of a training
+        whose process is still warm: it takes no new slot; `executors.local`), else unchanged."""
+        waiting = getattr(self._executor, "parked_keys", None)
+        parked = waiting() if waiting is not None else ()
+        if not parked:
+            return order
+        return sorted(order, key=lambda k: plan.nodes[k].spec.get("resume") not in parked)
 
     def _recheck_expired(self, plan: Plan, view: StateView) -> None:
         """Another owner's node whose lease seems to have run out: read its lease again (one query for all),

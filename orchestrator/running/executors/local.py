@@ -316,9 +316,9 @@ class LocalExecutor(Executor):
             job.parked_at = time.monotonic()
             self._parked[job.task.key] = job
 
-    def parked(self) -> list[LocalJob]:
-        """The jobs whose processes wait for their next link (oldest first)."""
-        return sorted(self._parked.values(), key=lambda j: j.parked_at)
+    def parked_keys(self) -> set[str]:
+        """The nodes whose processes wait for their next link (the scheduler offers those links first)."""
+        return {key for key, job in self._parked.items() if job._alive()}
 
     def _stop_parked(self, job: LocalJob, grace: float = 10.0) -> None:
         """End a parked process (its wait claimed, then `stop` handed to it; a signal if it does not go)."""
