@@ -20,6 +20,7 @@ from orchestrator.config import load_config
 from orchestrator.planning.plan import Planner
 from orchestrator.planning.segments import segments_of
 from orchestrator.running.executors.base import HANDOFF_FILE, PARKED_FILE, continues
+from orchestrator.running.executors.local import LocalExecutor
 from orchestrator.running.jobs import ATTEMPTS_FILE
 from orchestrator.store import DONE, Store
 
@@ -106,21 +107,39 @@ def test_one_slot_still_finishes_and_without_a_hold_each_segment_is_its_own_proc
     assert all(torch.equal(a[k], c[k]) for k in a)
 
 
+class _OneGpu(LocalExecutor):
+    """The local executor with one GPU that every node takes (its accounting; the jobs are real processes)."""
+
+    def _wants(self, task) -> int:
+        return 1
+
+
 @pytest.mark.slow
-def test_a_parked_trainer_yields_its_only_slot_to_an_evaluation(tmp_path):
-    """One slot, a budgeted ranking: each rung's evaluations need the slot the parked trainers hold; they are
-    stopped, the ranking finishes and equals the one with a process per segment."""
+def test_a_parked_cpu_trainer_gives_its_slot_back_and_a_gpu_one_yields_it(tmp_path, monkeypatch):
+    """One slot, a budgeted ranking: each rung's evaluations need the slot. A parked CPU process gives it back
+    at once (it only sleeps), so the evaluations run and the next rung continues the same process; a parked
+    process on a GPU keeps its GPU until the evaluations need it, is stopped then, and the next rung starts a
+    fresh one. All three rankings train the same weights."""
+    import orchestrator.results.budget as budget
+    import orchestrator.running.scheduler as scheduler
     _, paused = _experiments(tmp_path, slots=1)
     _, fresh = _experiments(tmp_path / "fresh", slots=1, **{"executor.hold_seconds": 0})
+    _, gpu = _experiments(tmp_path / "gpu", slots=1)
     outs = []
-    for path, results in ((paused, tmp_path / "r1"), (fresh, tmp_path / "r2")):
+    for path, results in ((paused, tmp_path / "r1"), (fresh, tmp_path / "r2"), (gpu, tmp_path / "r3")):
+        if path == gpu:   # one (pretend) GPU: every node takes it; the jobs see no CUDA device and run on the CPU
+            for var in ("OMP_NUM_THREADS", "ORCHESTRATOR_THREADS"):   # (one thread, as the CPU runs: same sums)
+                monkeypatch.setenv(var, "1")
+            for module in (scheduler, budget):
+                monkeypatch.setattr(module, "create_executor",
+                                    lambda config: _OneGpu(["none0"], 1, 1, 1, hold=600.0).start())
         assert main(["--config", str(path), "--results", str(results), "rank", "--budget", "halving", "--keep", "1",
                      "--quiet"]) == 0
         links, _ = _links(path, results)
         outs.append([_final_state(links[-1]), [_attempts(d)[0]["pid"] for d in links]])
-    (a, pids), (b, _) = outs
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    assert len(set(pids)) == 3          # each rung's parked trainer gave the slot to the evaluations
+    (a, cpu_pids), (b, fresh_pids), (c, gpu_pids) = outs
+    assert all(torch.equal(a[k], b[k]) and torch.equal(a[k], c[k]) for k in a)
+    assert len(set(cpu_pids)) == 1 and len(set(fresh_pids)) == 3 and len(set(gpu_pids)) == 3
 
 
 @pytest.mark.slow

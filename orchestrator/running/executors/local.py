@@ -37,6 +37,7 @@ REPO_ROOT = Path(__file__).resolve().parents[3]
 PARENT_ENV = "ORCHESTRATOR_PARENT_PID"
 UNKNOWN_EXIT = -1000   # a process that is not our child ended: gone, exit status unknown
 PARKED_UNREAD_SECONDS = 5.0   # a parked job whose result nobody read yields its slot after this all the same
+PARKED_CPU = 16               # CPU processes that may wait for their next link at once (each holds its memory)
 NO_JOB_ENV = ("STEREO_STORE_URL",)   # jobs never touch the store: its URL (and password) stays out of them
 
 
@@ -292,13 +293,14 @@ class LocalExecutor(Executor):
     def free_for(self, task: Task) -> bool:
         for job in list(self._jobs.values()):
             job.state()  # releases the resources of jobs that ended
-        if self._parked_for(task) is not None:
-            return True   # handed to the process that trained the segment it resumes: that one's slot
+        parked = self._parked_for(task)
+        if parked is not None:   # handed to the process that trained the segment it resumes: that one's slot
+            return parked.resources[0] != "none" or self._fits(0)   # (a CPU one gave its slot back: needs one)
         n = self._wants(task)
         while not self._fits(n):   # a parked process yields its slot to work that needs it
             # not one whose result its scheduler has not read yet: that one may be handed its next link first
-            yielding = [j for j in self._parked.values()
-                        if j.collected or time.monotonic() - j.parked_at > PARKED_UNREAD_SECONDS]
+            yielding = [j for j in self._parked.values() if j.resources[0] != "none"
+                        and (j.collected or time.monotonic() - j.parked_at > PARKED_UNREAD_SECONDS)]
             if not yielding:
                 break
             self._stop_parked(min(yielding, key=lambda j: j.parked_at))
@@ -312,9 +314,19 @@ class LocalExecutor(Executor):
         return job if job is not None and job._alive() else None
 
     def _park(self, job: LocalJob) -> None:
-        if job.parked_at is None:
-            job.parked_at = time.monotonic()
-            self._parked[job.task.key] = job
+        """A job's process parked: a CPU slot goes back at once (a sleeping process needs no core; its handoff
+        takes a free one), a GPU stays with it until another task needs it. At most `PARKED_CPU` sleep slotless."""
+        if job.parked_at is not None:
+            return
+        job.parked_at = time.monotonic()
+        self._parked[job.task.key] = job
+        if job.resources[0] == "cpu":
+            self._give_back(job.resources)
+            job.resources = ("none", None)
+            slotless = sorted((j for j in self._parked.values() if j.resources[0] == "none"),
+                              key=lambda j: j.parked_at)
+            for old in slotless[:max(0, len(slotless) - max(PARKED_CPU, self.cpu_slots))]:
+                self._stop_parked(old)
 
     def parked_keys(self) -> set[str]:
         """The nodes whose processes wait for their next link (the scheduler offers those links first)."""
@@ -348,7 +360,11 @@ class LocalExecutor(Executor):
         poll = parked._poll
         if parked.forked and self._fork is not None and self._fork.alive():
             poll = self._fork.poller(parked.pid, task.run_dir)   # (an orphan is found by its new folder)
-        job = LocalJob(task, parked.pid, self, parked.resources, poll)
+        resources = parked.resources
+        if resources[0] == "none":   # a CPU job gave its slot back when it parked: it takes a free one again
+            self._free_cpu -= 1
+            resources = ("cpu", 1)
+        job = LocalJob(task, parked.pid, self, resources, poll)
         job.forked, job.note = parked.forked, parked.note
         parked._state = JobState.DONE        # its own task is done; the process is the new job's now
         self._parked.pop(parked.task.key, None)
@@ -409,6 +425,8 @@ class LocalExecutor(Executor):
 
     def submit(self, task: Task) -> LocalJob:
         parked = self._parked_for(task)
+        if parked is not None and parked.resources[0] == "none" and not self._fits(0):
+            raise RuntimeError(f"no free slot for {task.name}")
         if parked is not None:
             if continues(task.spec, parked.task.key, parked.task.spec):
                 job = self._hand_over(parked, task)
