@@ -7,12 +7,13 @@ every node takes one of `slots` CPU slots with `threads` torch threads. Children
 killed orchestrator never leaves a training running that a restarted one would race.
 
 One process per training across its segments: a segment's job that finished parks (`executors.base`); its
-Job is then done (the scheduler records the segment) while the process lives on, holding its slot. `submit`
-of the next link (a task whose `resume` names a parked job's node and `continues` it) hands the task to that
-process instead of starting one: the new Job tracks the same pid and takes over its slot. A parked process
-keeps its slot only while nothing else needs it: when a task cannot be placed, the longest-parked process is
-told to stop (`free_for`), so one slot never deadlocks (the evaluations of segment n may need it before n+1).
-`close` stops every parked process; they die with the orchestrator like every child.
+Job is then done (the scheduler records the segment) while the process lives on. `submit` of the next link (a
+task whose `resume` names a parked job's node and `continues` it) hands the task to that process instead of
+starting one: the new Job tracks the same pid. A parked CPU process gives its slot back at once (it sleeps;
+the handoff takes a free slot again; at most PARKED_CPU wait); one on GPUs keeps them only while nothing else
+needs them: when a task cannot be placed, the longest-parked is told to stop (`free_for`), so one GPU never
+deadlocks (the evaluations of segment n may need it before n+1). `close` stops every parked process; they die
+with the orchestrator like every child.
 """
 from __future__ import annotations
 
