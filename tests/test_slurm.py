@@ -477,6 +477,15 @@ def test_rank_on_a_budget_through_slurm_equals_local_and_continues_later(tmp_pat
     assert {n.kind for n in nodes} == {"pretrain", "segment", "finetune", "evaluate"}
     assert all(n.job_id and slurm.read_job_id(run_folder(n.run_dir, tmp_path / "slurm", n.key)) == n.job_id
                for n in nodes)   # each a Slurm job
+    # the survivor's two links ran in one Slurm job (one queue wait), one process: its pid in both attempts
+    survivor = next(e["dataset"] for e in mine["entries"] if e["fraction_reached"] == 1.0)
+    links = sorted((n for n in nodes if n.kind in ("segment", "finetune") and
+                    n.name.split("@")[0].endswith(":" + survivor[:3].upper())), key=lambda n: n.kind != "segment")
+    assert [n.kind for n in links] == ["segment", "finetune"]
+    assert links[0].job_id == links[1].job_id
+    pids = [json.loads(line)["pid"] for n in links for line in
+            (run_folder(n.run_dir, tmp_path / "slurm", n.key) / "attempts.jsonl").read_text().splitlines()]
+    assert len(pids) == 2 and pids[0] == pids[1]
 
     full = run_cli("--config", str(cfg), "--results", str(tmp_path / "slurm"), "--executor", "slurm", "rank",
                    "--quiet", "--json", cwd=tmp_path)

@@ -26,7 +26,8 @@ EXECUTOR = Section("Where nodes run (runtime only: never part of a node's key)."
     "max_attempts": Key("how often a node whose job vanished is started in all (each time from its last "
                         "checkpoint)", "integer", schema={"minimum": 1}),
     "hold_seconds": Key("how long the process of a training's finished segment waits for the next segment, to "
-                        "go on in the same process (local executor; 0: a new process per segment)", "number",
+                        "go on in the same process (local and Slurm executors: one process, one queue wait; 0: a new process per "
+                        "segment)", "number",
                         schema={"minimum": 0}),
     "slurm": Key("options of the Slurm executor (checked whatever the kind)", "object", nullable=True,
                  schema=_slurm_keys),

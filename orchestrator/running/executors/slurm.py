@@ -10,6 +10,11 @@ so an orchestrator started again while jobs run re-attaches to them instead of s
 `orchestrate cancel` leaves `RUN_DIR/cancel_requested` before cancelling: a running orchestrator then stops
 like on Ctrl-C instead of resubmitting.
 
+A training's segments share one job (one queue wait): a segment's job writes its result and waits in its
+allocation (`executor.hold_seconds`, the protocol of `executors.base`); `submit` of the next link hands the task
+to it through the shared run folders and names the same job id in the new folder; a job whose wait ran out has
+ended, and the link gets a job of its own (resuming from the checkpoint, as always).
+
 This module submits and re-attaches; `slurm_setup` checks the `executor.slurm` options and the store's file
 system before anything is submitted; `slurm_accounting` asks squeue/sacct what became of the jobs.
 """
@@ -21,7 +26,8 @@ import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from orchestrator.running.executors.base import JOB_LOG, Executor, Job, JobState, Task, read_result, write_json_atomic
+from orchestrator.running.executors.base import (HANDOFF_FILE, HOLD_ENV, JOB_LOG, PARKED_FILE, TAKEN_FILE, Executor, Job,
+                                                 JobState, Task, continues, read_json, read_result, write_json_atomic)
 from orchestrator.running.executors.slurm_accounting import (  # noqa: F401  (LOST_AFTER_S, node_slurm_states: also here)
     CANCEL_FILE, FINISHED_OK, JOB_ID_FILE, LOST_AFTER_S, PENDING_STATES, REQUEUE_STATES, RUNNING_STATES, StateCache,
     newest_job_id, node_slurm_states, read_job_id, sacct_state, slurm_available, slurm_log_tail, slurm_logs, vanished)
@@ -104,6 +110,10 @@ class SlurmJob(Job):
         else:
             self.seen, self.unknown_since = True, None
         if base in RUNNING_STATES:
+            if self._parked_now():   # this link is done; the job waits in its allocation for the next one
+                self._final = JobState.DONE
+                self.executor._parked[self.task.key] = self
+                return JobState.DONE
             return JobState.RUNNING
         if base in PENDING_STATES:
             return JobState.PENDING
@@ -120,6 +130,11 @@ class SlurmJob(Job):
         if base in REQUEUE_STATES and self.requeues < self.executor.max_requeue:
             return self._resubmit()
         return self._finish(JobState.FAILED)
+
+    def _parked_now(self) -> bool:
+        """The job wrote this task's result and waits for the next link (parked.json names this node)."""
+        info = read_json(self.task.run_dir / PARKED_FILE)
+        return bool(info) and info.get("key") == self.task.key and read_result(self.task.run_dir) is not None
 
     def _finish(self, state: JobState) -> JobState:
         self._final = state
@@ -185,7 +200,8 @@ class SlurmExecutor(Executor):
     name = "slurm"
     jobs_outlive_orchestrator = True   # a stopped orchestrator (store gone) leaves them; the next one re-attaches
 
-    def __init__(self, folder: Path, options: Mapping[str, Any] | None = None, max_running: int | None = None):
+    def __init__(self, folder: Path, options: Mapping[str, Any] | None = None, max_running: int | None = None,
+                 hold: float = 0.0):
         self.options = check_options(options or {})
         if not slurm_available():
             raise StereoError("the slurm executor needs Slurm's sbatch on PATH (is this a Slurm login node?)")
@@ -200,11 +216,14 @@ class SlurmExecutor(Executor):
         self.cache = StateCache(float(self.options.get("poll_s", 2.0)))
         self.started = time.time()
         self._active: dict[str, SlurmJob] = {}
+        self._parked: dict[str, SlurmJob] = {}   # node key -> the job that finished it and waits for the next link
+        self.hold = max(0.0, float(hold))         # seconds a finished segment's job waits (executor.hold_seconds)
         self.resubmit_hooks: list = []
 
     @classmethod
     def from_config(cls, config, **kwargs) -> "SlurmExecutor":
         refuse_sqlite_on_network_fs(config.store)
+        kwargs.setdefault("hold", config.executor.hold_seconds)
         return cls(Path(config.results_dir) / "slurm", config.executor.slurm, **kwargs)
 
     def capacity(self) -> int:
@@ -269,6 +288,7 @@ class SlurmExecutor(Executor):
         env["STEREO_STORE_URL"] = ""   # sbatch copies our environment: jobs never need the store (nor its password)
         env.setdefault("ORCHESTRATOR_THREADS", str(params["cpus_per_task"]))
         env.setdefault("PYTHONUNBUFFERED", "1")
+        env[HOLD_ENV] = str(self.hold)   # a segment's job waits this long for the next link (jobs._hold_seconds)
         with _environment(env):
             try:
                 job = executor.submit(NodeRunner(str(task.run_dir), distributed))
@@ -283,6 +303,9 @@ class SlurmExecutor(Executor):
         between sbatch and recording the id): that one is adopted, never submitted twice."""
         if self.cancel_requested(task.run_dir):
             raise CancelRequested(f"`orchestrate cancel` cancelled {task.name}")
+        handed = self._hand_over(task)
+        if handed is not None:
+            return handed
         alive = read_job_id(task.run_dir)
         if alive and sacct_state(alive).split("+")[0] in RUNNING_STATES | PENDING_STATES:
             job = SlurmJob(task, alive, self)
@@ -293,6 +316,50 @@ class SlurmExecutor(Executor):
         job = SlurmJob(task, self._submit_job(task), self)
         self._active[task.key] = job
         return job
+
+    def parked_keys(self) -> set[str]:
+        """The nodes whose jobs wait for their next link (the scheduler offers those links first)."""
+        return {key for key, job in self._parked.items()
+                if self.cache.state(job.job_id).split("+")[0] in RUNNING_STATES}
+
+    def _hand_over(self, task: Task) -> SlurmJob | None:
+        """Give `task` to the running job that trained the segment it resumes (no new sbatch, no queue wait);
+        None when there is none, it is not this training's, or its wait just ran out (then a new job runs it)."""
+        parked = self._parked.get(task.spec.get("resume") or "")
+        if parked is None or not continues(task.spec, parked.task.key, parked.task.spec):
+            return None
+        if self.cache.state(parked.job_id).split("+")[0] not in RUNNING_STATES:
+            self._parked.pop(parked.task.key, None)
+            self.cache.forget(parked.job_id)
+            return None
+        task.write()
+        (task.run_dir / CANCEL_FILE).unlink(missing_ok=True)
+        old = parked.task.run_dir
+        try:
+            os.rename(old / PARKED_FILE, old / TAKEN_FILE)   # claimed: its own expiry can no longer win
+        except FileNotFoundError:   # its wait ran out just now: the job ends by itself
+            self._parked.pop(parked.task.key, None)
+            self.cache.forget(parked.job_id)
+            return None
+        (task.run_dir / JOB_ID_FILE).write_text(parked.job_id + "\n")   # a later orchestrator re-attaches to it
+        write_json_atomic(old / HANDOFF_FILE, {"run_dir": str(task.run_dir), "key": task.key})
+        self._parked.pop(parked.task.key, None)
+        job = SlurmJob(task, parked.job_id, self, requeues=parked.requeues)
+        job.seen = True
+        self._active[task.key] = job
+        return job
+
+    def _release_parked(self) -> None:
+        """Tell every waiting job to end now (its allocation goes back to the cluster)."""
+        for job in list(self._parked.values()):
+            old = job.task.run_dir
+            try:
+                os.rename(old / PARKED_FILE, old / TAKEN_FILE)
+                write_json_atomic(old / HANDOFF_FILE, {"stop": True})
+            except FileNotFoundError:
+                pass
+            self.cache.forget(job.job_id)
+        self._parked.clear()
 
     def attach(self, job_id: str, task: Task) -> SlurmJob | None:
         """Re-attach to a job an earlier orchestrator submitted (the run folder names its newest id): ours
@@ -318,7 +385,9 @@ class SlurmExecutor(Executor):
 
     def close(self) -> None:
         """Jobs keep running on the cluster when the orchestrator stops; a later orchestrator re-attaches
-        (Ctrl-C cancels them through the scheduler, which calls `cancel` on each)."""
+        (Ctrl-C cancels them through the scheduler, which calls `cancel` on each). Jobs waiting for a next link
+        that will not come are told to end."""
+        self._release_parked()
 
 
 class _environment:
